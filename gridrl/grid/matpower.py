@@ -88,6 +88,9 @@ def read_matpower(path: str | Path) -> MatpowerCase:
         while "]" not in body[-1]:
             if i >= len(lines):
                 raise CaseFormatError(f"{path}:{start_line}: mpc.{name} = [ is never closed with ']'")
+            if _ASSIGN.match(_strip_comment(lines[i])):
+                raise CaseFormatError(f"{path}:{start_line}: mpc.{name} = [ is never closed with ']' "
+                                      f"(line {i + 1} starts a new assignment)")
             body.append(_strip_comment(lines[i]))
             i += 1
         body[-1] = body[-1].split("]", 1)[0]

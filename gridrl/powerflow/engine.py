@@ -22,7 +22,7 @@ import numpy as np
 from scipy.sparse import csr_matrix
 
 from gridrl.grid import Grid
-from gridrl.grid.matpower import BS, BUS_TYPE, GS, REF_BUS_TYPE, TAP, VA, VM
+from gridrl.grid.matpower import BS, BUS_TYPE, GS, REF_BUS_TYPE, SHIFT, TAP, VA, VM
 
 with warnings.catch_warnings():
     warnings.simplefilter("ignore")
@@ -61,8 +61,9 @@ class PowerFlowResult:
 
     Attributes (all numpy, leading dimension B, case row order):
         bus_vm_pu, bus_va_deg: (B, n_bus) voltage magnitude (p.u.) and angle (degrees).
-        bus_p_inj_mw, bus_q_inj_mvar: (B, n_bus) net injection into the network at each bus
-            (generation - demand - shunt), from the solved branch flows.
+        bus_p_inj_mw, bus_q_inj_mvar: (B, n_bus) net injection at each bus, generation - demand
+            (as MATPOWER's V conj(Ybus V)): the solved branch flows out of the bus plus the shunt's
+            consumption (Gs Vm^2, -Bs Vm^2), so sum(bus_p_inj_mw) = loss_mw + shunt consumption.
         branch_p_from_mw, branch_q_from_mvar, branch_p_to_mw, branch_q_to_mvar: (B, n_branch)
             power entering each branch at its from / to end.
         gen_p_mw, gen_q_mvar: (B, n_gen) generator output after primary response.
@@ -147,8 +148,8 @@ class PowerFlowEngine:
             self._slack_gen_weight_share = 1.0
         self.model = model
 
-        # branch rows -> lightsim2grid lines (TAP == 0) then trafos, as init_from_matpower orders them
-        is_trafo = case.branch[:, TAP] != 0
+        # branch rows -> lightsim2grid lines (TAP == 0 and SHIFT == 0) then trafos, as init_from_matpower orders them
+        is_trafo = (case.branch[:, TAP] != 0) | (case.branch[:, SHIFT] != 0)
         self._line_rows = np.flatnonzero(~is_trafo)
         self._trafo_rows = np.flatnonzero(is_trafo)
         self._sweep_order = np.concatenate([self._line_rows, self._trafo_rows])
@@ -192,6 +193,10 @@ class PowerFlowEngine:
                 raise ValueError(f"PowerFlowInputs.{name} contains NaN or inf")
         if inputs.branch_outage.shape != (batch,):
             raise ValueError(f"PowerFlowInputs.branch_outage has shape {inputs.branch_outage.shape}, expected ({batch},)")
+        outage = inputs.branch_outage
+        if outage.dtype.kind not in "iu" or np.any((outage < -1) | (outage >= g.n_branch)):
+            raise ValueError(f"PowerFlowInputs.branch_outage must hold integer branch rows in [0, {g.n_branch}) "
+                             f"or -1 (none), got dtype {outage.dtype}, values {np.unique(outage)[:10].tolist()}")
 
     # ------------------------------------------------------------------ solve
     def solve(self, inputs: PowerFlowInputs, chunk_size: int = 4096) -> PowerFlowResult:
