@@ -1,0 +1,35 @@
+"""Generate a labelled snapshot dataset: ``python recipes/make_dataset.py grid=ieee39 n_snapshots=... seed=...``."""
+import json
+
+import hydra
+import numpy as np
+from omegaconf import DictConfig, OmegaConf
+
+from gridrl.grid import build_grid
+from gridrl.grid.overlay import REPO_CONF
+from gridrl.scenarios.dataset import DatasetConfig, dataset_summary, make_dataset, overflow_table
+
+
+@hydra.main(version_base=None, config_path="../conf", config_name="make_dataset")
+def main(cfg: DictConfig) -> None:
+    grid = build_grid(OmegaConf.to_container(cfg.grid, resolve=True), overlay_path=REPO_CONF / f"{cfg.grid.name}.yaml")
+    config = DatasetConfig(n_snapshots=cfg.n_snapshots, test_size=cfg.test_size, seed=cfg.seed,
+                           chunk_size=cfg.chunk_size, n_workers=cfg.n_workers, oracle=cfg.oracle,
+                           store_states=cfg.store_states, freq_tolerance_hz=cfg.freq_tolerance_hz)
+    print(grid.summary())
+    train, test, meta = make_dataset(grid, config, out_dir=cfg.out_dir)
+    print(f"wrote {cfg.out_dir}: {meta['n_train']} train / {meta['n_test']} test snapshots "
+          f"in {meta['seconds']:.1f} s ({meta['snapshots_per_s']:.0f} snapshots/s)")
+    for name, split in (("train", train), ("test", test)):
+        if split.batch_size[0] == 0:
+            continue
+        print(f"\n{name} split, Table III form (snapshots by number of overflowing monitored elements):")
+        rows = {"Benchmark": split["benchmark", "overflow_count"].numpy()}
+        if "oracle" in split.keys():
+            rows["Oracle"] = split["oracle", "overflow_count"].numpy()
+        print(overflow_table(rows))
+        print(json.dumps({k: round(v, 4) if isinstance(v, float) else v for k, v in dataset_summary(split).items()}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
