@@ -124,6 +124,7 @@ def read_matpower(path: str | Path) -> MatpowerCase:
 
 def _parse_matrix(path: Path, name: str, first_line: int, body: list[str]) -> np.ndarray:
     rows: list[list[float]] = []
+    row_lines: list[int] = []
     for offset, text in enumerate(body):
         for row_text in text.split(";"):
             tokens = row_text.replace(",", " ").split()
@@ -131,16 +132,18 @@ def _parse_matrix(path: Path, name: str, first_line: int, body: list[str]) -> np
                 continue
             try:
                 rows.append([float(tok) for tok in tokens])
+                row_lines.append(first_line + offset)
             except ValueError as exc:
                 raise CaseFormatError(
                     f"{path}:{first_line + offset}: mpc.{name} holds a non-number in row {len(rows) + 1}: {exc}"
                 ) from None
     if not rows:
         return np.zeros((0, 0))
-    widths = {len(r) for r in rows}
-    if len(widths) != 1:
-        bad = next(k for k, r in enumerate(rows) if len(r) != len(rows[0]))
+    widths = [len(r) for r in rows]
+    if len(set(widths)) != 1:
+        usual = max(set(widths), key=widths.count)  # the width most rows have
+        bad = next(k for k, w in enumerate(widths) if w != usual)
         raise CaseFormatError(
-            f"{path}: mpc.{name} row {bad + 1} has {len(rows[bad])} columns, row 1 has {len(rows[0])}"
+            f"{path}:{row_lines[bad]}: mpc.{name} row {bad + 1} has {widths[bad]} columns, the other rows have {usual}"
         )
     return np.asarray(rows, dtype=np.float64)

@@ -230,7 +230,9 @@ class SACLagrangianLoss(SACLoss):
         if num_cost_qvalue_nets < 1:
             raise ValueError(f"num_cost_qvalue_nets must be >= 1, got {num_cost_qvalue_nets}.")
         if cost_estimate not in _COST_ESTIMATES:
-            raise ValueError(f"cost_estimate must be one of {_COST_ESTIMATES}, got {cost_estimate!r}.")
+            raise ValueError(
+                f"cost_estimate must be one of {_COST_ESTIMATES}, got {cost_estimate!r}."
+            )
         if episode_cost_window < 1:
             raise ValueError(f"episode_cost_window must be >= 1, got {episode_cost_window}.")
         multiplier = self._make_multiplier(
@@ -252,7 +254,9 @@ class SACLagrangianLoss(SACLoss):
         device = self.log_alpha.device
         self.register_buffer("cost_limit", torch.tensor(float(cost_limit), device=device))
         self.register_buffer("_episode_costs", torch.zeros(episode_cost_window, device=device))
-        self.register_buffer("_num_recorded_episodes", torch.zeros((), dtype=torch.long, device=device))
+        self.register_buffer(
+            "_num_recorded_episodes", torch.zeros((), dtype=torch.long, device=device)
+        )
         self.lagrange_multiplier = multiplier.to(device)
 
         self._owns_cost_qvalue_network = cost_qvalue_network is None
@@ -345,7 +349,7 @@ class SACLagrangianLoss(SACLoss):
         self._out_keys = values
 
     @property
-    def gamma_value(self) -> Tensor:
+    def discount(self) -> Tensor:
         """Discount of the loss's value estimator, shared by the reward and cost critics."""
         gamma = getattr(self.value_estimator, "gamma", None)
         if gamma is None:
@@ -358,7 +362,7 @@ class SACLagrangianLoss(SACLoss):
     def cost_limit_discounted(self) -> Tensor:
         r""":math:`\bar C = \frac{1 - \gamma^T}{1 - \gamma} \bar c` (scalar tensor)."""
         limit = discounted_cost_limit(
-            float(self.cost_limit), self.cost_horizon, float(self.gamma_value)
+            float(self.cost_limit), self.cost_horizon, float(self.discount)
         )
         return torch.tensor(limit, dtype=self.cost_limit.dtype, device=self.cost_limit.device)
 
@@ -484,16 +488,16 @@ class SACLagrangianLoss(SACLoss):
                 next_tensordict.get(self.tensor_keys.state_action_cost_value).max(0)[0]
             )
             cost = self._as_column(
-                tensordict.get(("next", self.tensor_keys.cost)), next_cost_value
+                tensordict["next", self.tensor_keys.cost], next_cost_value
             )
             terminated = self._as_column(
-                tensordict.get(("next", self.tensor_keys.terminated)), next_cost_value
+                tensordict["next", self.tensor_keys.terminated], next_cost_value
             )
             # where, not multiplication: terminal next-states may hold non-finite values.
             bootstrap = torch.where(
                 terminated.bool(), torch.zeros_like(next_cost_value), next_cost_value
             )
-            gamma = self.gamma_value.to(next_cost_value)
+            gamma = self.discount.to(next_cost_value)
             return (cost.to(next_cost_value) + gamma * bootstrap).squeeze(-1)
 
     def cost_qvalue_loss(self, tensordict: TensorDictBase) -> tuple[Tensor, dict[str, Tensor]]:
