@@ -171,6 +171,7 @@ class PowerFlowEngine:
         self._v_flat = v0
         self.v_init = v0.copy()
         self._sweeps: dict[int, ScenarioSweepCPP] = {}
+        self._sweep_masks: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # contingencies last set on each sweep
 
     # ------------------------------------------------------------------ inputs
     def case_inputs(self, batch_size: int = 1) -> PowerFlowInputs:
@@ -213,6 +214,8 @@ class PowerFlowEngine:
         if sweep is None:
             if len(self._sweeps) > 8:
                 self._sweeps.clear()
+                self._sweep_masks.clear()
+            self._sweep_masks.pop(batch, None)
             sweep = ScenarioSweepCPP(self.model)
             sweep.nb_thread = self.n_threads
             sweep.compute_gen_results = True
@@ -238,10 +241,15 @@ class PowerFlowEngine:
             trafo = self._is_trafo[rows]
             line_mask[hit[~trafo], self._branch_kind_pos[rows[~trafo]]] = True
             trafo_mask[hit[trafo], self._branch_kind_pos[rows[trafo]]] = True
-        if len(self._line_rows):
-            sweep.set_contingency_lines(line_mask)
-        if len(self._trafo_rows):
-            sweep.set_contingency_trafos(trafo_mask)
+        # setting contingencies, even an all-False mask, makes the next compute about twice as slow
+        # (measured: +0.1 ms on case39, +15 ms on ACTIVSg2000, one row): only set them when they change
+        last = self._sweep_masks.get(batch)
+        if last is None or not (np.array_equal(last[0], line_mask) and np.array_equal(last[1], trafo_mask)):
+            if len(self._line_rows):
+                sweep.set_contingency_lines(line_mask)
+            if len(self._trafo_rows):
+                sweep.set_contingency_trafos(trafo_mask)
+            self._sweep_masks[batch] = (line_mask, trafo_mask)
         sweep.compute(self.v_init, self.max_iter, self.tol)
 
         converged = np.asarray(sweep.converged_mask(), dtype=bool)

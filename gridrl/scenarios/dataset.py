@@ -118,6 +118,10 @@ def _init_worker(grid: Grid, config: DatasetConfig) -> None:
 def _run_chunk(args) -> TensorDict:
     seed_seq, size = args
     w = _WORKER
+    # a reused lightsim2grid sweep carries state between solves (results differ in the last bits with
+    # its history): start every chunk from fresh sweeps, so that a chunk does not depend on which
+    # chunks its worker solved before
+    w["problem"].engine._sweeps.clear()
     batch = w["sampler"].sample(size, np.random.default_rng(seed_seq))
     return batch_to_tensordict(w["problem"], batch, w["oracle"], _store_states(w["problem"].grid, w["config"]))
 

@@ -1,0 +1,17 @@
+# The paper's Table I (for GPU runs: about 220-270 ms per update on 2 CPU cores).
+# "Temperature 0.006" is the fixed alpha; "maximum entropy 0.1" is read as the target entropy
+# (per action dimension x n_actions is not stated; used only with fixed_alpha: false).
+# Batch 256, lr 0.001 and the replay buffer of 50,000 are set by optim=paper buffer=paper.
+defaults:
+  - ssac
+  - _self_
+name: ssac_paper
+hidden: [2048, 1024, 512]
+activation: relu
+value_network: true
+gamma: 0.99
+tau: 0.0002
+alpha: 0.006
+fixed_alpha: true
+target_entropy: 0.1
+lagrange_init: 0.0

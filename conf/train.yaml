@@ -1,0 +1,33 @@
+# python recipes/train.py                      (ieee39, SSAC, prints the evaluation table)
+# python recipes/train.py -m seed=8,10,18,22,28 (the paper's five seeds)
+defaults:
+  - grid: ieee39
+  - algo: ssac
+  - env: default
+  - collector: default
+  - buffer: default
+  - optim: default
+  - eval: default
+  - _self_
+
+seed: 8
+torch_threads: 1           # 2 threads thrash when the env and other work share the 2 cores
+progress: true
+time_budget_s: 0          # > 0: stop collecting after this many seconds (checked at evaluations)
+dataset:
+  path: null              # a dataset from recipes/make_dataset.py; null: generate the test split here
+  train_from_dataset: true
+  n_test: 1000
+  seed: 12345             # the held-out snapshots' seed (training samples use the run's seed)
+  oracle: true
+  n_workers: 1
+  cache_dir: ${hydra:runtime.cwd}/data/datasets
+checkpoint:
+  save_buffer: true
+
+hydra:
+  run:
+    dir: outputs/train/${grid.name}/${algo.name}/seed${seed}
+  sweep:
+    dir: multirun/train/${grid.name}/${algo.name}
+    subdir: seed${seed}

@@ -1,0 +1,23 @@
+"""Train an SSAC (or SAC) agent and print its evaluation: ``python recipes/train.py [key=value ...]``."""
+from pathlib import Path
+
+import hydra
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import DictConfig
+
+from gridrl.training.loop import table_ii, train
+
+
+@hydra.main(version_base=None, config_path="../conf", config_name="train")
+def main(cfg: DictConfig) -> float:
+    result = train(cfg, Path(HydraConfig.get().runtime.output_dir))
+    print(f"\nEvaluation on {result['total_cases']} held-out snapshots ({result['hardware']}):")
+    print(table_ii([result]))
+    print(f"mean loss difference vs benchmark (eq. 23): {result['mean_loss_diff_pct']:.3f} %; "
+          f"overflows met while training: {result['train_cost_cumulative']:.0f}; "
+          f"{result['train_frames']} env steps in {result['train_seconds']:.0f} s")
+    return result["success_rate"]
+
+
+if __name__ == "__main__":
+    main()
