@@ -18,7 +18,7 @@ from scipy.sparse.csgraph import connected_components
 
 from gridrl.grid import available_grids, build_grid, load_grid, read_matpower
 from gridrl.grid.matpower import (
-    BR_STATUS, BUS_I, F_BUS, GEN_BUS, GEN_STATUS, GS, PD, PG, PMAX, QD, SHIFT, T_BUS, TAP, VA, VM,
+    BR_STATUS, BUS_I, F_BUS, GEN_STATUS, GS, PD, PG, QD, SHIFT, T_BUS, TAP, VA, VM,
 )
 from gridrl.powerflow import PowerFlowEngine, PowerFlowInputs, PowerFlowResult
 

@@ -186,8 +186,8 @@ class FrequencyControlEnv(EnvBase):
         self._outage[rows] = snap["branch_outage"].numpy()
         self._benchmark_loss[rows] = snap["benchmark", "loss_mw"].numpy()
         self._index[rows] = idx
-        post = snap["post"]
-        if "bus_vm_pu" not in post.keys():
+        post = snap.get("post", None)
+        if post is None or "bus_vm_pu" not in post.keys():
             return None
         res = PowerFlowResult(
             **{f: post[f].numpy().astype(np.float64) for f in STATE_FIELDS},

@@ -156,7 +156,7 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
                 optim.step()
                 loss.project_lagrange_()
                 target_updater.step()
-            last_losses = {k: float(out[k]) for k in ("loss_actor", "loss_qvalue", "loss_cost_qvalue", "alpha", "lagrange")}
+            last_losses = {k: float(out[k].detach()) for k in ("loss_actor", "loss_qvalue", "loss_cost_qvalue", "alpha", "lagrange")}
         collector.update_policy_weights_()
         if frames >= next_eval or frames >= total:
             next_eval += int(cfg.eval.every_frames)
