@@ -1,0 +1,60 @@
+"""Env steps/s of FrequencyControlEnv (with reward and cost transforms) next to raw lightsim2grid power flows/s.
+
+Run: python benchmarks/env_throughput.py [--grids ieee39,ieee118,activsg2000] [--seconds 3]
+Each env step here is one action and one AC power flow; with max_steps=1 every step also resets the
+env to a fresh snapshot drawn from a pre-generated dataset (stored states: no power flow at reset).
+"""
+import argparse
+import time
+
+import numpy as np
+import torch
+
+from gridrl.envs import FrequencyControlEnv, make_env
+from gridrl.grid import load_grid
+from gridrl.scenarios.dataset import DatasetConfig, make_dataset
+from gridrl.scenarios.problem import ControlProblem
+
+
+def env_rate(env, batch: int, seconds: float) -> float:
+    td = env.reset()
+    n_actions = env.base_env.n_actions
+    steps, start = 0, time.perf_counter()
+    while time.perf_counter() - start < seconds:
+        td["action"] = torch.rand(td.batch_size + (n_actions,)) * 2 - 1
+        _, td = env.step_and_maybe_reset(td)
+        steps += max(batch, 1)
+    return steps / (time.perf_counter() - start)
+
+
+def raw_rate(problem, seconds: float) -> float:
+    model, v0 = problem.engine.model, problem.engine.v_init
+    count, start = 0, time.perf_counter()
+    while time.perf_counter() - start < seconds:
+        model.ac_pf(v0.copy(), 20, 1e-8)
+        count += 1
+    return count / (time.perf_counter() - start)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--grids", default="ieee39,ieee118,activsg2000")
+    parser.add_argument("--seconds", type=float, default=3.0)
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    print("| grid | batch | env steps/s | raw ac_pf/s (same run) | env / raw |")
+    print("|---|---|---|---|---|")
+    for name in args.grids.split(","):
+        grid = load_grid(name)
+        problem = ControlProblem(grid)
+        n = 256 if grid.n_bus < 500 else 32
+        train, _, _ = make_dataset(grid, DatasetConfig(n_snapshots=n + 1, test_size=1, oracle=False, chunk_size=n), progress=False)
+        raw = raw_rate(problem, args.seconds)
+        for batch in (1, 64):
+            env = make_env(FrequencyControlEnv(grid, dataset=train, batch_size=(batch,), problem=problem, seed=0))
+            rate = env_rate(env, batch, args.seconds)
+            print(f"| {name} | {batch} | {rate:,.0f} | {raw:,.0f} | {rate / raw:.2f} |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
