@@ -9,19 +9,8 @@ from torchrl.envs.utils import check_env_specs
 
 import gridrl  # noqa: F401  (registers the gymnasium env)
 from gridrl.envs import FrequencyControlEnv, FrequencyControlReward, make_env
-from gridrl.grid import GridConfigError, load_grid
+from gridrl.grid import GridConfigError
 from gridrl.scenarios.dataset import DatasetConfig, make_dataset
-from gridrl.scenarios.problem import ControlProblem
-
-
-@pytest.fixture(scope="module")
-def grid():
-    return load_grid("ieee39")
-
-
-@pytest.fixture(scope="module")
-def problem(grid):
-    return ControlProblem(grid)
 
 
 @pytest.fixture(scope="module")

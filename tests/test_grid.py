@@ -12,20 +12,10 @@ from gridrl.grid import (
     CaseFormatError, GridConfigError, available_grids, build_grid, load_grid, read_matpower,
 )
 from gridrl.grid.matpower import BUS_AREA, BUS_I, F_BUS, GEN_BUS, PD, PMAX, QD, T_BUS
+from tests.conftest import write_case
 
 DATA = Path(__file__).resolve().parents[1] / "gridrl" / "grid" / "data"
 CASE39 = DATA / "case39.m"
-
-
-def write_case(path: Path, base_mva: float, bus: np.ndarray, gen: np.ndarray, branch: np.ndarray) -> Path:
-    """Write a minimal MATPOWER version-2 case file (full float precision)."""
-    out = ["function mpc = case_test", "mpc.version = '2';", f"mpc.baseMVA = {base_mva!r};"]
-    for name, m in (("bus", bus), ("gen", gen), ("branch", branch)):
-        out.append(f"mpc.{name} = [")
-        out.extend("\t" + "\t".join(repr(float(x)) for x in row) + ";" for row in m)
-        out.append("];")
-    path.write_text("\n".join(out) + "\n")
-    return path
 
 
 def _monitor_first_branch(case: Path) -> dict:

@@ -21,6 +21,7 @@ from gridrl.grid.matpower import (
     BR_STATUS, BUS_I, F_BUS, GEN_STATUS, GS, PD, PG, QD, SHIFT, T_BUS, TAP, VA, VM,
 )
 from gridrl.powerflow import PowerFlowEngine, PowerFlowInputs, PowerFlowResult
+from tests.conftest import write_case
 
 with warnings.catch_warnings():
     warnings.simplefilter("ignore")
@@ -49,17 +50,6 @@ def _one_area_grid(case: str | Path, name: str = "x"):
     f, t = int(c.branch[0, F_BUS]), int(c.branch[0, T_BUS])
     return build_grid({"name": name, "case": str(case),
                        "monitored": {"ties": "none", "flowgates": [{"name": "f", "branches": [[f, t]]}]}})
-
-
-def write_case(path: Path, base_mva: float, bus: np.ndarray, gen: np.ndarray, branch: np.ndarray) -> Path:
-    """Write a minimal MATPOWER version-2 case file (full float precision)."""
-    out = ["function mpc = case_test", "mpc.version = '2';", f"mpc.baseMVA = {base_mva!r};"]
-    for name, m in (("bus", bus), ("gen", gen), ("branch", branch)):
-        out.append(f"mpc.{name} = [")
-        out.extend("\t" + "\t".join(repr(float(x)) for x in row) + ";" for row in m)
-        out.append("];")
-    path.write_text("\n".join(out) + "\n")
-    return path
 
 
 def pypower_solve(grid, inputs: PowerFlowInputs, row: int) -> dict:

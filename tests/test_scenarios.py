@@ -21,14 +21,12 @@ import numpy as np
 import pytest
 import torch
 
-from gridrl.grid import load_grid
 from gridrl.powerflow import PowerFlowEngine, PowerFlowInputs
 from gridrl.scenarios.dataset import (
     DatasetConfig, batch_to_tensordict, generate_snapshots, load_dataset, make_dataset, overflow_table,
     save_dataset,
 )
 from gridrl.scenarios.oracle import RedispatchOracle, admittance_matrix, loss_sensitivities
-from gridrl.scenarios.problem import ControlProblem
 from gridrl.scenarios.sampler import SnapshotSampler
 
 REPO = Path(__file__).resolve().parents[1]
@@ -38,16 +36,6 @@ SMALL = dict(n_snapshots=64, test_size=16, seed=3, chunk_size=16, oracle=True)
 
 
 # ---------------------------------------------------------------------------------------------- fixtures
-@pytest.fixture(scope="module")
-def grid():
-    return load_grid("ieee39")
-
-
-@pytest.fixture(scope="module")
-def problem(grid):
-    return ControlProblem(grid)
-
-
 @pytest.fixture(scope="module")
 def sampler(problem):
     return SnapshotSampler(problem)
