@@ -102,7 +102,17 @@ class FrequencyControlEnv(EnvBase):
         self._plant_of_gen = g.plant_of_gen
         self._sheddable_share = g.max_shed_fraction
         self._last: dict[str, np.ndarray] | None = None
+        self._snapshots = self._dataset_arrays(dataset)
         self._make_specs()
+        # every float entry is written into one float32 block per call, then handed out as views
+        widths = {"observation": self.observation_size()}
+        widths.update({k: getattr(g, size) for k, size in PHYSICAL_VECTOR_KEYS.items()})
+        widths.update({k: 1 for k in PHYSICAL_SCALAR_KEYS})
+        self._float_slices, start = {}, 0
+        for key, width in widths.items():
+            self._float_slices[key] = slice(start, start + width)
+            start += width
+        self._float_width = start
 
     # ------------------------------------------------------------------ specs
     def observation_size(self) -> int:
@@ -127,7 +137,7 @@ class FrequencyControlEnv(EnvBase):
         self.done_spec = Composite(done=flag, terminated=flag.clone(), truncated=flag.clone(), shape=bs)
 
     # ------------------------------------------------------------------ physics to tensors
-    def _observation(self, res: PowerFlowResult, rows: np.ndarray) -> dict[str, np.ndarray]:
+    def _observation(self, res: PowerFlowResult, rows: np.ndarray | slice) -> dict[str, np.ndarray]:
         """Physical quantities (float arrays, leading dim len(rows)) of solved rows."""
         p, g = self.problem, self.grid
         base = g.base_mva
@@ -150,18 +160,35 @@ class FrequencyControlEnv(EnvBase):
             flow / p.limit_mw], axis=1)
         return out
 
-    def _to_tensordict(self, values: dict[str, np.ndarray], n_rows: int, shape: torch.Size) -> TensorDict:
-        spec = self.observation_spec
-        data = {}
-        for key, arr in values.items():
-            t = torch.from_numpy(np.ascontiguousarray(arr)).to(spec[key].dtype)
-            data[key] = t.reshape(shape + t.shape[1:])
-        return TensorDict(data, batch_size=shape)
+    def _emit(self, values: dict[str, np.ndarray]) -> TensorDict:
+        """A TensorDict of the env's batch shape holding ``values`` (leading dim ``n_envs``)."""
+        shape, n = self.batch_size, self.n_envs
+        block = np.empty((n, self._float_width), dtype=np.float32)
+        for key, cols in self._float_slices.items():
+            block[:, cols] = values[key]
+        floats = torch.from_numpy(block).reshape(shape + (self._float_width,))
+        data = {key: floats[..., cols] for key, cols in self._float_slices.items()}
+        for key in FLAG_KEYS:
+            data[key] = torch.from_numpy(values[key].astype(bool)).reshape(shape + (1,))
+        for key in ("overflow_count", "snapshot_index"):
+            data[key] = torch.from_numpy(values[key].astype(np.int64)).reshape(shape + (1,))
+        return TensorDict._new_unsafe(data, batch_size=shape)
+
+    @staticmethod
+    def _dataset_arrays(dataset: TensorDictBase | None) -> dict[str, np.ndarray] | None:
+        """NumPy views (no copy for memory-mapped datasets) of the fields a reset reads."""
+        if dataset is None:
+            return None
+        keys = ["gen_setpoint_mw", "load_p_mw", "load_q_mvar", "hvdc_post_mw", "branch_outage", ("benchmark", "loss_mw")]
+        post = dataset.get("post", None)
+        if post is not None and "bus_vm_pu" in post.keys():
+            keys += [("post", f) for f in STATE_FIELDS + ("loss_mw", "primary_response_mw", "freq_dev_hz", "converged")]
+        return {key: dataset.get(key).numpy() for key in keys}
 
     # ------------------------------------------------------------------ reset
-    def _draw(self, rows: np.ndarray) -> PowerFlowResult | None:
-        """Load snapshots into ``rows``; returns their post-disturbance state when stored."""
-        k = len(rows)
+    def _draw(self, rows: np.ndarray | slice) -> PowerFlowResult | None:
+        """Load snapshots into ``rows`` (indices, or ``slice(None)`` for all); returns their post-disturbance state when stored."""
+        k = self.n_envs if isinstance(rows, slice) else len(rows)
         if self.dataset is None:
             batch = self._sampler.sample(k, self._rng)
             self._setpoint[rows] = batch.gen_setpoint_mw
@@ -178,25 +205,21 @@ class FrequencyControlEnv(EnvBase):
             self._cursor = int((self._cursor + k) % n_data)
         else:
             idx = self._rng.integers(0, n_data, size=k)
-        snap = self.dataset[torch.as_tensor(idx)]
-        self._setpoint[rows] = snap["gen_setpoint_mw"].numpy()
-        self._load_p[rows] = snap["load_p_mw"].numpy()
-        self._load_q[rows] = snap["load_q_mvar"].numpy()
-        self._hvdc[rows] = snap["hvdc_post_mw"].numpy()
-        self._outage[rows] = snap["branch_outage"].numpy()
-        self._benchmark_loss[rows] = snap["benchmark", "loss_mw"].numpy()
+        snap = self._snapshots
+        self._setpoint[rows] = snap["gen_setpoint_mw"][idx]
+        self._load_p[rows] = snap["load_p_mw"][idx]
+        self._load_q[rows] = snap["load_q_mvar"][idx]
+        self._hvdc[rows] = snap["hvdc_post_mw"][idx]
+        self._outage[rows] = snap["branch_outage"][idx]
+        self._benchmark_loss[rows] = snap["benchmark", "loss_mw"][idx]
         self._index[rows] = idx
-        post = snap.get("post", None)
-        if post is None or "bus_vm_pu" not in post.keys():
+        if ("post", "bus_vm_pu") not in snap:
             return None
-        res = PowerFlowResult(
-            **{f: post[f].numpy().astype(np.float64) for f in STATE_FIELDS},
-            loss_mw=post["loss_mw"].numpy(), primary_response_mw=post["primary_response_mw"].numpy(),
-            freq_dev_hz=post["freq_dev_hz"].numpy(), converged=post["converged"].numpy(),
-            n_iter=np.zeros(k, dtype=np.int64))
-        return res
+        post = {f: snap["post", f][idx].astype(np.float64) for f in STATE_FIELDS + ("loss_mw", "primary_response_mw", "freq_dev_hz")}
+        post["converged"] = snap["post", "converged"][idx]
+        return PowerFlowResult(**post, n_iter=np.zeros(k, dtype=np.int64))
 
-    def _inputs(self, rows: np.ndarray) -> PowerFlowInputs:
+    def _inputs(self, rows: np.ndarray | slice) -> PowerFlowInputs:
         return PowerFlowInputs(load_p_mw=self._load_p[rows] - self._shed[rows], load_q_mvar=self._load_q[rows],
                                gen_p_mw=self._setpoint[rows], hvdc_p_mw=self._hvdc[rows],
                                branch_outage=self._outage[rows])
@@ -205,23 +228,25 @@ class FrequencyControlEnv(EnvBase):
         mask = None
         if tensordict is not None and "_reset" in tensordict.keys():
             mask = tensordict["_reset"].reshape(-1).cpu().numpy().astype(bool)
-        rows = np.arange(self.n_envs) if mask is None else np.flatnonzero(mask)
-        if len(rows):
+        if mask is None or self._last is None or mask.all():
+            rows = slice(None)
+        else:
+            rows = np.flatnonzero(mask)
+        if isinstance(rows, slice) or len(rows):
             self._shed[rows] = 0.0
             self._steps[rows] = 0
             res = self._draw(rows)
             if res is None:
                 res = self.problem.solve(self._inputs(rows))
             values = self._observation(res, rows)
-            if self._last is None or mask is None:
-                self._last = {k: np.zeros((self.n_envs,) + v.shape[1:], dtype=v.dtype) for k, v in values.items()}
-            for k, v in values.items():
-                self._last[k][rows] = v
-        out = self._to_tensordict(self._last, self.n_envs, self.batch_size)
-        done = torch.zeros(self.batch_size + (1,), dtype=torch.bool)
-        out.set("done", done)
-        out.set("terminated", done.clone())
-        out.set("truncated", done.clone())
+            if isinstance(rows, slice):
+                self._last = values
+            else:
+                for k, v in values.items():
+                    self._last[k][rows] = v
+        out = self._emit(self._last)
+        for key in ("done", "terminated", "truncated"):
+            out.set(key, torch.zeros(self.batch_size + (1,), dtype=torch.bool))
         return out
 
     # ------------------------------------------------------------------ step
@@ -235,9 +260,9 @@ class FrequencyControlEnv(EnvBase):
             raise ValueError("action contains NaN or inf")
         return np.clip(a, -1.0, 1.0)
 
-    def apply_action(self, action: np.ndarray, rows: np.ndarray | None = None) -> None:
+    def apply_action(self, action: np.ndarray, rows: np.ndarray | slice | None = None) -> None:
         """Move setpoints (and shed load) of ``rows`` by a (len(rows), n_actions) action in [-1, 1]."""
-        rows = np.arange(self.n_envs) if rows is None else rows
+        rows = slice(None) if rows is None else rows
         g, p = self.grid, self.problem
         plant_action = action[:, : g.n_plant]
         per_gen = np.where(self._plant_of_gen >= 0, plant_action[:, np.clip(self._plant_of_gen, 0, None)], 0.0)
@@ -254,15 +279,15 @@ class FrequencyControlEnv(EnvBase):
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = self.validate_action(tensordict.get("action"))
-        rows = np.arange(self.n_envs)
+        rows = slice(None)
         self.apply_action(action, rows)
         self._steps += 1
         res = self.problem.solve(self._inputs(rows))
         values = self._observation(res, rows)
         self._last = values
-        out = self._to_tensordict(values, self.n_envs, self.batch_size)
-        converged = torch.from_numpy(res.converged.copy()).reshape(self.batch_size + (1,))
-        solved = out["solved"]
+        out = self._emit(values)
+        converged = out.get("converged")
+        solved = out.get("solved")
         # the decision horizon is part of the task (an operator acts at most max_steps times), so its
         # end is terminal, not a time-limit truncation: nothing is bootstrapped past it
         horizon = torch.from_numpy(self._steps >= self.max_steps).reshape(self.batch_size + (1,))

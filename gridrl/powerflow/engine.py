@@ -158,9 +158,10 @@ class PowerFlowEngine:
         self._branch_kind_pos[self._trafo_rows] = np.arange(len(self._trafo_rows))
         self._is_trafo = is_trafo
         n_br = grid.n_branch
-        # (n_branch, n_bus) incidence of the from / to ends, to sum branch flows into bus injections
-        self._from_incidence = csr_matrix((np.ones(n_br), (np.arange(n_br), grid.branch_from_bus)), shape=(n_br, grid.n_bus))
-        self._to_incidence = csr_matrix((np.ones(n_br), (np.arange(n_br), grid.branch_to_bus)), shape=(n_br, grid.n_bus))
+        # (n_bus, 2 n_branch) incidence of the from then to ends: bus injection = sum of the flows leaving it
+        ends = np.concatenate([grid.branch_from_bus, grid.branch_to_bus])
+        self._bus_incidence = csr_matrix((np.ones(2 * n_br), (ends, np.arange(2 * n_br))), shape=(grid.n_bus, 2 * n_br))
+        self._case_of_sweep_branch = np.argsort(self._sweep_order)  # case row -> position in the sweep's order
         self._shunt_g_mw = case.bus[:, GS]
         self._shunt_b_mvar = case.bus[:, BS]
         self._gen_on = grid.gen_in_service
@@ -258,18 +259,16 @@ class PowerFlowEngine:
         branch = np.asarray(sweep.compute_branch_results())  # (B, n_line + n_trafo, 4), lines then trafos
         gen = np.asarray(sweep.get_gen_results())  # (B, n_gen, 2)
 
-        n_br = g.n_branch
-        p_from = np.zeros((batch, n_br)); q_from = np.zeros((batch, n_br))
-        p_to = np.zeros((batch, n_br)); q_to = np.zeros((batch, n_br))
-        order = self._sweep_order
-        p_from[:, order] = branch[:, :, 0]; q_from[:, order] = branch[:, :, 1]
-        p_to[:, order] = branch[:, :, 2]; q_to[:, order] = branch[:, :, 3]
+        branch = branch[:, self._case_of_sweep_branch]  # case row order
+        p_from, q_from = branch[:, :, 0], branch[:, :, 1]
+        p_to, q_to = branch[:, :, 2], branch[:, :, 3]
         vm = np.abs(voltages)
         va = np.rad2deg(np.angle(voltages))
-        p_inj = self._shunt_g_mw * vm**2
-        q_inj = -self._shunt_b_mvar * vm**2
-        p_inj = p_inj + (self._from_incidence.T @ p_from.T).T + (self._to_incidence.T @ p_to.T).T
-        q_inj = q_inj + (self._from_incidence.T @ q_from.T).T + (self._to_incidence.T @ q_to.T).T
+        vm2 = vm * vm
+        inj = self._bus_incidence @ branch.reshape(batch, -1, 2, 2).transpose(2, 1, 0, 3).reshape(-1, batch * 2)
+        inj = inj.reshape(g.n_bus, batch, 2)
+        p_inj = self._shunt_g_mw * vm2 + inj[:, :, 0].T
+        q_inj = -self._shunt_b_mvar * vm2 + inj[:, :, 1].T
         gen_p = gen[:, :, 0] if gen.size else np.zeros((batch, g.n_gen))
         gen_q = gen[:, :, 1] if gen.size else np.zeros((batch, g.n_gen))
         gen_response = (gen_p - np.where(self._gen_on, inputs.gen_p_mw, 0.0)).sum(axis=1)
