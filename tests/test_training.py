@@ -1,24 +1,11 @@
 """A short SSAC run learns (beats the random policy) and checkpoints are checked against the grid."""
-from pathlib import Path
-
 import pytest
 import torch
-from hydra import compose, initialize_config_dir
 from tensordict.nn import TensorDictModule
 
 from gridrl.training.evaluation import evaluate_policy
 from gridrl.training.loop import CheckpointMismatchError, load_checkpoint, train
-
-CONF = str(Path(__file__).resolve().parents[1] / "conf")
-
-
-def _cfg(tmp_path, *overrides):
-    with initialize_config_dir(config_dir=CONF, version_base=None):
-        return compose("train", overrides=[
-            "algo.hidden=[64,64]", "collector.total_frames=2048", "collector.init_random_frames=256",
-            "collector.frames_per_batch=64", "optim.utd_ratio=0.5", "optim.batch_size=128", "eval.every_frames=1024",
-            "eval.n_snapshots=100", "dataset.n_test=100", "dataset.oracle=false", f"dataset.cache_dir={tmp_path}",
-            "progress=false", *overrides], return_hydra_config=False)
+from tests.conftest import train_cfg as _cfg
 
 
 class _RandomPolicy(TensorDictModule):

@@ -3,6 +3,7 @@ name: ssac
 safe: true
 hidden: [256, 256]
 activation: relu
+normalize_observation: 4096  # standardise observations with statistics of this many reset states (0: off)
 value_network: false      # true: SAC v1 with a state-value network (paper eqs. 8-11)
 gamma: 0.99
 tau: 0.005

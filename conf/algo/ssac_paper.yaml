@@ -8,6 +8,7 @@ defaults:
 name: ssac_paper
 hidden: [2048, 1024, 512]
 activation: relu
+normalize_observation: 4096  # standardise observations with statistics of this many reset states (0: off)
 value_network: true
 gamma: 0.99
 tau: 0.0002

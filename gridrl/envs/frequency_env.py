@@ -55,6 +55,46 @@ def production_cost(grid: Grid, gen_p_mw: np.ndarray) -> np.ndarray:
     return (cost * grid.gen_in_service).sum(axis=1)
 
 
+def observation_size(grid: Grid) -> int:
+    """Width of the flat observation (eq. 17 plus frequency deviation and monitored loadings)."""
+    return grid.n_bus + 2 * grid.n_branch + 2 * grid.n_gen + 2 + grid.n_monitored
+
+
+def observation_vector(problem: ControlProblem, res: PowerFlowResult, monitored_flow_mw: np.ndarray | None = None) -> np.ndarray:
+    """(B, observation_size) flat observation of solved states, MW and MVAr in per unit of the case's base.
+
+    Layout: bus |V| (p.u.), branch P_from and Q_from, generator P and Q, the imbalance taken up by
+    primary response, delta f (Hz), monitored flow / limit.
+    """
+    base = problem.grid.base_mva
+    flow = problem.monitored_flow_mw(res) if monitored_flow_mw is None else monitored_flow_mw
+    return np.concatenate([
+        res.bus_vm_pu, res.branch_p_from_mw / base, res.branch_q_from_mvar / base, res.gen_p_mw / base,
+        res.gen_q_mvar / base, res.primary_response_mw[:, None] / base, res.freq_dev_hz[:, None],
+        flow / problem.limit_mw], axis=1)
+
+
+def apply_redispatch(problem: ControlProblem, action: np.ndarray, setpoint_mw: np.ndarray, load_p_mw: np.ndarray,
+                     shed_mw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Eq. 18: new (B, n_gen) setpoints and (B, n_load) shed MW after a (B, n_actions) action in [-1, 1].
+
+    Plant k moves each of its units by a_k times the unit's up- (a_k > 0) or down-reserve (a_k < 0);
+    controllable load j sheds max(a_j, 0) times its sheddable share of demand (shedding never undone).
+    """
+    g = problem.grid
+    plant_of_gen = g.plant_of_gen
+    per_gen = np.where(plant_of_gen >= 0, action[:, : g.n_plant][:, np.clip(plant_of_gen, 0, None)], 0.0)
+    reserve = np.where(per_gen >= 0, problem.up_reserve_mw(setpoint_mw), problem.down_reserve_mw(setpoint_mw))
+    setpoint = np.clip(setpoint_mw + per_gen * reserve, g.gen_p_min_mw, g.gen_p_max_mw)
+    shed = np.array(shed_mw, dtype=np.float64, copy=True)
+    if len(g.controllable_loads):
+        loads = g.controllable_loads
+        shed_share = np.clip(action[:, g.n_plant:], 0.0, 1.0)
+        target = shed_share * g.max_shed_fraction * np.clip(load_p_mw[:, loads], 0.0, None)
+        shed[:, loads] = np.maximum(shed[:, loads], target)
+    return setpoint, shed
+
+
 class FrequencyControlEnv(EnvBase):
     """Coordinated frequency and tie-line flow control over disturbance snapshots.
 
@@ -99,8 +139,6 @@ class FrequencyControlEnv(EnvBase):
         self._steps = np.zeros(n, dtype=np.int64)
         self._benchmark_loss = np.zeros(n)
         self._index = np.full(n, -1, dtype=np.int64)
-        self._plant_of_gen = g.plant_of_gen
-        self._sheddable_share = g.max_shed_fraction
         self._last: dict[str, np.ndarray] | None = None
         self._snapshots = self._dataset_arrays(dataset)
         self._make_specs()
@@ -116,8 +154,7 @@ class FrequencyControlEnv(EnvBase):
 
     # ------------------------------------------------------------------ specs
     def observation_size(self) -> int:
-        g = self.grid
-        return g.n_bus + 2 * g.n_branch + 2 * g.n_gen + 2 + g.n_monitored
+        return observation_size(self.grid)
 
     def _make_specs(self) -> None:
         g, bs = self.grid, self.batch_size
@@ -140,7 +177,6 @@ class FrequencyControlEnv(EnvBase):
     def _observation(self, res: PowerFlowResult, rows: np.ndarray | slice) -> dict[str, np.ndarray]:
         """Physical quantities (float arrays, leading dim len(rows)) of solved rows."""
         p, g = self.problem, self.grid
-        base = g.base_mva
         flow = p.monitored_flow_mw(res)
         overflow = np.clip(flow - p.limit_mw, 0.0, None)
         count = (flow > p.limit_mw).sum(axis=1)
@@ -154,10 +190,7 @@ class FrequencyControlEnv(EnvBase):
             benchmark_loss_mw=self._benchmark_loss[rows][:, None], converged=converged[:, None],
             solved=solved[:, None], overflow_count=count[:, None], snapshot_index=self._index[rows][:, None],
         )
-        out["observation"] = np.concatenate([
-            res.bus_vm_pu, res.branch_p_from_mw / base, res.branch_q_from_mvar / base, res.gen_p_mw / base,
-            res.gen_q_mvar / base, res.primary_response_mw[:, None] / base, res.freq_dev_hz[:, None],
-            flow / p.limit_mw], axis=1)
+        out["observation"] = observation_vector(p, res, flow)
         return out
 
     def _emit(self, values: dict[str, np.ndarray]) -> TensorDict:
@@ -263,19 +296,8 @@ class FrequencyControlEnv(EnvBase):
     def apply_action(self, action: np.ndarray, rows: np.ndarray | slice | None = None) -> None:
         """Move setpoints (and shed load) of ``rows`` by a (len(rows), n_actions) action in [-1, 1]."""
         rows = slice(None) if rows is None else rows
-        g, p = self.grid, self.problem
-        plant_action = action[:, : g.n_plant]
-        per_gen = np.where(self._plant_of_gen >= 0, plant_action[:, np.clip(self._plant_of_gen, 0, None)], 0.0)
-        setpoint = self._setpoint[rows]
-        reserve = np.where(per_gen >= 0, p.up_reserve_mw(setpoint), p.down_reserve_mw(setpoint))
-        self._setpoint[rows] = np.clip(setpoint + per_gen * reserve, g.gen_p_min_mw, g.gen_p_max_mw)
-        if len(g.controllable_loads):
-            shed_share = np.clip(action[:, g.n_plant:], 0.0, 1.0)
-            loads = g.controllable_loads
-            target = shed_share * self._sheddable_share * np.clip(self._load_p[rows][:, loads], 0.0, None)
-            shed = self._shed[rows]
-            shed[:, loads] = np.maximum(shed[:, loads], target)
-            self._shed[rows] = shed
+        self._setpoint[rows], self._shed[rows] = apply_redispatch(
+            self.problem, action, self._setpoint[rows], self._load_p[rows], self._shed[rows])
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = self.validate_action(tensordict.get("action"))

@@ -21,6 +21,7 @@ import torch
 from tensordict import TensorDict
 
 from gridrl.grid import Grid
+from gridrl.powerflow import PowerFlowResult
 from gridrl.scenarios.oracle import RedispatchOracle
 from gridrl.scenarios.problem import ControlProblem
 from gridrl.scenarios.sampler import SnapshotBatch, SnapshotSampler
@@ -213,6 +214,19 @@ def load_dataset(path: str | Path) -> tuple[TensorDict, TensorDict, dict]:
     if meta.get("version") != DATASET_VERSION:
         raise ValueError(f"{path}: dataset version {meta.get('version')} is not {DATASET_VERSION}; regenerate it")
     return TensorDict.load_memmap(path / "train"), TensorDict.load_memmap(path / "test"), meta
+
+
+def stored_result(snapshots: TensorDict, name: str = "post") -> PowerFlowResult | None:
+    """The solved state ``name`` ("pre", "post", "benchmark") of dataset rows as a ``PowerFlowResult``
+    (leading dim: the rows; a single row gets one), or None when the dataset did not store states."""
+    sub = snapshots.get(name, None)
+    if sub is None or "bus_vm_pu" not in sub.keys():
+        return None
+    as_rows = lambda t: t.numpy().reshape((-1,) + tuple(t.shape[snapshots.batch_dims:]))  # noqa: E731
+    fields = {f: as_rows(sub[f]).astype(np.float64) for f in STATE_FIELDS + ("loss_mw", "primary_response_mw", "freq_dev_hz")}
+    n = fields["loss_mw"].shape[0]
+    return PowerFlowResult(**fields, converged=as_rows(sub["converged"]).astype(bool),
+                           n_iter=np.zeros(n, dtype=np.int64))
 
 
 def overflow_table(rows: dict[str, np.ndarray], max_count: int | None = None) -> str:

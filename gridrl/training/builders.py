@@ -20,11 +20,43 @@ TRANSITION_KEYS = ("observation", "action", ("next", "observation"), ("next", "r
                    ("next", "done"), ("next", "terminated"))
 
 
+class NormalizedMLP(nn.Module):
+    """An MLP whose first input (the observation) is standardised with fixed statistics.
+
+    The statistics are buffers, so they travel with the state dict into checkpoints, exported
+    policies and ``gridrl.deploy``. Later inputs (the action of a Q network) pass unchanged.
+    """
+
+    def __init__(self, mlp: nn.Module, obs_size: int):
+        super().__init__()
+        self.mlp = mlp
+        self.register_buffer("obs_mean", torch.zeros(obs_size))
+        self.register_buffer("obs_std", torch.ones(obs_size))
+
+    def set_statistics(self, mean: torch.Tensor, std: torch.Tensor) -> None:
+        self.obs_mean.copy_(mean)
+        self.obs_std.copy_(std)
+
+    def forward(self, observation: torch.Tensor, *others: torch.Tensor) -> torch.Tensor:
+        return self.mlp((observation - self.obs_mean) / self.obs_std, *others)
+
+
+def observation_statistics(observations: torch.Tensor, min_std: float = 1e-3) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-feature mean and std of (N, obs_size) observations; std floored at ``min_std`` so that
+    features constant over the sample (slack-bus voltage, fixed flows) are not blown up."""
+    observations = observations.double()
+    return observations.mean(0).float(), observations.std(0).clamp_min(min_std).float()
+
+
+def normalizers(module: nn.Module) -> list[NormalizedMLP]:
+    return [m for m in module.modules() if isinstance(m, NormalizedMLP)]
+
+
 def make_actor(obs_size: int, n_actions: int, hidden: list[int], activation: str = "relu") -> ProbabilisticActor:
     """Tanh-Gaussian policy on ``observation``; actions in [-1, 1]^n_actions."""
     net = nn.Sequential(
-        MLP(in_features=obs_size, out_features=2 * n_actions, num_cells=list(hidden),
-            activation_class=ACTIVATIONS[activation]),
+        NormalizedMLP(MLP(in_features=obs_size, out_features=2 * n_actions, num_cells=list(hidden),
+                          activation_class=ACTIVATIONS[activation]), obs_size),
         NormalParamExtractor(scale_mapping="biased_softplus_1.0", scale_lb=1e-4))
     module = TensorDictModule(net, in_keys=["observation"], out_keys=["loc", "scale"])
     return ProbabilisticActor(module, in_keys=["loc", "scale"], spec=None, distribution_class=TanhNormal,
@@ -36,21 +68,30 @@ def make_qvalue(obs_size: int, n_actions: int, hidden: list[int], activation: st
                 out_key: str = "state_action_value") -> ValueOperator:
     net = MLP(in_features=obs_size + n_actions, out_features=1, num_cells=list(hidden),
               activation_class=ACTIVATIONS[activation])
-    return ValueOperator(net, in_keys=["observation", "action"], out_keys=[out_key])
+    return ValueOperator(NormalizedMLP(net, obs_size), in_keys=["observation", "action"], out_keys=[out_key])
 
 
 def make_value(obs_size: int, hidden: list[int], activation: str = "relu") -> ValueOperator:
     net = MLP(in_features=obs_size, out_features=1, num_cells=list(hidden), activation_class=ACTIVATIONS[activation])
-    return ValueOperator(net, in_keys=["observation"], out_keys=["state_value"])
+    return ValueOperator(NormalizedMLP(net, obs_size), in_keys=["observation"], out_keys=["state_value"])
 
 
-def make_loss(algo, obs_size: int, n_actions: int, horizon: int):
-    """Actor, ``SACLagrangianLoss`` (lambda frozen at 0 for plain SAC) and its ``SoftUpdate``."""
+def make_loss(algo, obs_size: int, n_actions: int, horizon: int,
+              obs_stats: tuple[torch.Tensor, torch.Tensor] | None = None):
+    """Actor, ``SACLagrangianLoss`` (lambda frozen at 0 for plain SAC) and its ``SoftUpdate``.
+
+    obs_stats: (mean, std) that every network standardises its observation with (set before the
+    loss copies the networks into its functional parameters, targets included).
+    """
     hidden, act = list(algo.hidden), algo.activation
     actor = make_actor(obs_size, n_actions, hidden, act)
     qvalue = make_qvalue(obs_size, n_actions, hidden, act)
     cost_qvalue = make_qvalue(obs_size, n_actions, hidden, act, out_key="state_action_cost_value")
     value = make_value(obs_size, hidden, act) if algo.value_network else None
+    if obs_stats is not None:
+        for net in (actor, qvalue, cost_qvalue, value):
+            for norm in normalizers(net) if net is not None else ():
+                norm.set_statistics(*obs_stats)
     with torch.no_grad():  # materialise lazy shapes
         from tensordict import TensorDict
 

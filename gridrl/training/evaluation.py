@@ -58,7 +58,7 @@ def evaluate_policy(policy, grid, problem, split: TensorDictBase, env_cfg, max_s
                                freq_tolerance_hz=float(env_cfg.freq_tolerance_hz), sequential=True, problem=problem)
     env = make_env(base, reward=dict(env_cfg.reward))
     per = {k: [] for k in ("episode_reward", "episode_cost", "freq_ok", "flows_ok", "solved", "overflow_count",
-                           "loss_mw", "benchmark_loss_mw", "converged", "snapshot_index")}
+                           "loss_mw", "benchmark_loss_mw", "freq_dev_hz", "converged", "snapshot_index")}
     done_rows = 0
     tol = float(env_cfg.freq_tolerance_hz)
     with set_exploration_type(ExplorationType.DETERMINISTIC):
@@ -79,6 +79,7 @@ def evaluate_policy(policy, grid, problem, split: TensorDictBase, env_cfg, max_s
             per["overflow_count"].append(final["overflow_count"][sl, 0].numpy())
             per["loss_mw"].append(final["loss_mw"][sl, 0].double().numpy())
             per["benchmark_loss_mw"].append(final["benchmark_loss_mw"][sl, 0].double().numpy())
+            per["freq_dev_hz"].append(final["freq_dev_hz"][sl, 0].double().numpy())
             per["converged"].append(final["converged"][sl, 0].numpy())
             per["snapshot_index"].append(rollout[..., 0]["snapshot_index"][sl, 0].numpy())
             done_rows += take

@@ -18,7 +18,8 @@ from gridrl.grid import build_grid
 from gridrl.grid.overlay import REPO_CONF
 from gridrl.scenarios.dataset import DatasetConfig, grid_fingerprint, load_dataset, make_dataset
 from gridrl.scenarios.problem import ControlProblem
-from gridrl.training.builders import TRANSITION_KEYS, make_collector, make_loss, make_replay_buffer, make_train_env
+from gridrl.training.builders import (TRANSITION_KEYS, make_collector, make_loss, make_replay_buffer, make_train_env,
+                                     observation_statistics)
 from gridrl.training.evaluation import decision_time_ms, evaluate_policy, hardware
 
 CHECKPOINT = "checkpoint.pt"
@@ -33,6 +34,11 @@ def save_checkpoint(path: Path, state: dict) -> None:
     tmp = path.with_name(path.name + ".tmp")
     torch.save(state, tmp)
     os.replace(tmp, path)
+
+
+def save_policy(path: Path, actor, meta: dict, config: dict) -> None:
+    """The trained actor with its grid/layout ``meta`` and run ``config`` (what ``gridrl.deploy.load_policy`` reads)."""
+    save_checkpoint(Path(path), {"actor": actor.state_dict(), "meta": meta, "config": config})
 
 
 def load_checkpoint(path: Path, fingerprint: str, obs_size: int, n_actions: int) -> dict:
@@ -66,6 +72,28 @@ def eval_dataset(cfg: DictConfig, grid):
     return load_dataset(out)[1], meta
 
 
+def initial_observations(env, n: int, seed: int) -> torch.Tensor:
+    """(>= n, obs_size) observations right after reset (the states every episode starts from),
+    drawn by ``env`` with its own ``seed``."""
+    env.set_seed(seed)
+    rows = []
+    while sum(r.shape[0] for r in rows) < n:
+        rows.append(env.reset()["observation"].reshape(-1, env.base_env.observation_size()))
+    return torch.cat(rows)
+
+
+def annealed_lr(cfg: DictConfig, frames: int, seconds: float) -> float:
+    """Network learning rate: linear from ``optim.lr`` to ``optim.lr_end`` (None: constant) over the
+    run, whose progress is the larger of frames / total_frames and seconds / time_budget_s."""
+    lr, lr_end = float(cfg.optim.lr), cfg.optim.get("lr_end")
+    if lr_end is None:
+        return lr
+    progress = frames / max(int(cfg.collector.total_frames), 1)
+    if float(cfg.time_budget_s) > 0:
+        progress = max(progress, seconds / float(cfg.time_budget_s))
+    return lr + (float(lr_end) - lr) * min(progress, 1.0)
+
+
 def train(cfg: DictConfig, run_dir: Path) -> dict:
     """Train one agent; returns the final evaluation (Table II row) and writes logs/checkpoints in run_dir."""
     torch.manual_seed(int(cfg.seed))
@@ -89,7 +117,12 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
     probe_env = env_fn()
     obs_size = probe_env.base_env.observation_size()
     n_actions = probe_env.base_env.n_actions
-    actor, loss, target_updater = make_loss(cfg.algo, obs_size, n_actions, horizon=int(cfg.env.max_steps))
+    obs_stats = None
+    if cfg.algo.normalize_observation:
+        obs_stats = observation_statistics(initial_observations(probe_env, int(cfg.algo.normalize_observation),
+                                                                  seed=int(cfg.seed) + 1_000_003))
+    actor, loss, target_updater = make_loss(cfg.algo, obs_size, n_actions, horizon=int(cfg.env.max_steps),
+                                            obs_stats=obs_stats)
     optim = torch.optim.Adam(loss.optimizer_param_groups(), lr=float(cfg.optim.lr))
     buffer = make_replay_buffer(cfg.buffer, cfg.optim.batch_size)
     meta = {"grid": grid.name, "fingerprint": fingerprint, "obs_size": obs_size, "n_actions": n_actions,
@@ -113,7 +146,7 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
     collector = make_collector(env_fn, actor, cfg.collector, total_frames=remaining,
                                init_random_frames=max(int(cfg.collector.init_random_frames) - frames, 0))
     log_fields = ["frames", "eval_success_rate", "eval_return", "eval_cost", "eval_unsolved_frequency",
-                  "eval_unsolved_flows", "train_cost_cumulative", "lagrange", "loss_actor", "loss_qvalue",
+                  "eval_unsolved_flows", "train_cost_cumulative", "lagrange", "lr", "loss_actor", "loss_qvalue",
                   "loss_cost_qvalue", "alpha", "seconds"]
     csv_path = run_dir / "progress.csv"
     new_csv = not csv_path.is_file()
@@ -147,6 +180,7 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
         if cfg.algo.cost_estimate == "episodes" and finished.any():
             loss.record_episode_costs(batch["next", "episode_cost"][finished])
         if len(buffer) >= int(cfg.optim.batch_size) and frames >= int(cfg.collector.init_random_frames):
+            optim.param_groups[0]["lr"] = annealed_lr(cfg, frames, time.perf_counter() - start)
             for _ in range(max(1, int(round(utd * batch.numel())))):
                 sample = buffer.sample()
                 out = loss(sample)
@@ -164,7 +198,8 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
             row = {"frames": frames, "eval_success_rate": ev["success_rate"], "eval_return": ev["mean_return"],
                    "eval_cost": ev["mean_cost"], "eval_unsolved_frequency": ev["unsolved_frequency"],
                    "eval_unsolved_flows": ev["unsolved_flows"], "train_cost_cumulative": train_cost,
-                   "lagrange": last_losses.get("lagrange", float(loss.lagrange)), "loss_actor": last_losses.get("loss_actor"),
+                   "lagrange": last_losses.get("lagrange", float(loss.lagrange)), "lr": optim.param_groups[0]["lr"],
+                   "loss_actor": last_losses.get("loss_actor"),
                    "loss_qvalue": last_losses.get("loss_qvalue"), "loss_cost_qvalue": last_losses.get("loss_cost_qvalue"),
                    "alpha": last_losses.get("alpha"), "seconds": time.perf_counter() - start}
             history.append(row)
@@ -195,9 +230,7 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
     final["dropped_nonfinite_transitions"] = dropped
     per = final.pop("per_snapshot")
     np.savez(run_dir / "eval_per_snapshot.npz", **per)
-    torch.save({"actor": actor.state_dict(), "meta": meta, "config": OmegaConf.to_container(cfg, resolve=True)},
-               run_dir / "policy.pt.tmp")
-    os.replace(run_dir / "policy.pt.tmp", run_dir / "policy.pt")
+    save_policy(run_dir / "policy.pt", actor, meta, OmegaConf.to_container(cfg, resolve=True))
     (run_dir / "result.json").write_text(json.dumps(final, indent=2))
     return final
 

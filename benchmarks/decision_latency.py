@@ -1,0 +1,89 @@
+"""Latency of one decision on CPU: the policy alone, and the validated ensemble of five.
+
+Run: python benchmarks/decision_latency.py [--grids ieee39,ieee118,activsg2000] [--repeats 200]
+
+Policies have random weights (latency does not depend on training) with the default network
+(256, 256) and the paper's (2048, 1024, 512). "ensemble + validation" is ``EnsembleDecider.decide``
+with five agents: observation, five forward passes, one batched AC power flow of the five
+proposals, ranking; "(+ state PF)" also solves the snapshot's own post-disturbance state first
+(when the caller does not pass it in). A fallback's time is left out (the decision's own
+``timings_ms`` up to validation are summed): the oracle's time is in the evaluation report.
+Peer in the same run: one raw lightsim2grid ``ac_pf`` of the grid.
+"""
+import argparse
+import time
+
+import numpy as np
+import torch
+
+from gridrl.deploy import EnsembleDecider, Snapshot, deterministic_policy
+from gridrl.envs import observation_size
+from gridrl.grid import load_grid
+from gridrl.scenarios.problem import ControlProblem
+from gridrl.scenarios.sampler import SnapshotSampler
+from gridrl.training.builders import make_actor
+
+NETWORKS = {"default (256, 256)": [256, 256], "paper (2048, 1024, 512)": [2048, 1024, 512]}
+
+
+def percentiles(times_s: list[float]) -> tuple[float, float]:
+    ms = 1e3 * np.asarray(times_s)
+    return float(np.percentile(ms, 50)), float(np.percentile(ms, 99))
+
+
+def time_calls(fn, repeats: int) -> tuple[float, float]:
+    for _ in range(5):
+        fn()
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return percentiles(times)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--grids", default="ieee39,ieee118,activsg2000")
+    parser.add_argument("--repeats", type=int, default=200)
+    parser.add_argument("--snapshots", type=int, default=8)
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    print("torch threads: 1; milliseconds, p50 / p99")
+    print("| grid | network | policy alone | ensemble of 5 + validation | (+ state PF) | raw ac_pf |")
+    print("|---|---|---|---|---|---|")
+    for name in args.grids.split(","):
+        grid = load_grid(name)
+        problem = ControlProblem(grid)
+        batch = SnapshotSampler(problem).sample(args.snapshots, np.random.default_rng(0))
+        snaps = [Snapshot(batch.gen_setpoint_mw[i], batch.load_p_mw[i], batch.load_q_mvar[i], batch.hvdc_post_mw[i],
+                          int(batch.branch_outage[i])) for i in range(args.snapshots)]
+        posts = [batch.post.rows(slice(i, i + 1)) for i in range(args.snapshots)]
+        model, v0 = problem.engine.model, problem.engine.v_init
+        raw = time_calls(lambda: model.ac_pf(v0.copy(), 20, 1e-8), max(args.repeats // 4, 20))
+        n_obs = observation_size(grid)
+        for label, hidden in NETWORKS.items():
+            policies = []
+            for seed in range(5):
+                torch.manual_seed(seed)
+                policies.append(deterministic_policy(make_actor(n_obs, grid.n_plant, hidden), grid.n_plant))
+            obs = torch.randn(1, n_obs)
+            with torch.no_grad():
+                alone = time_calls(lambda: policies[0](obs), args.repeats)
+            decider = EnsembleDecider(problem, policies, fallback="benchmark")
+
+            def ensemble_ms(with_state: bool) -> tuple[float, float]:
+                times = []
+                for r in range(max(args.repeats // 4, 20) + 5):
+                    i = r % len(snaps)
+                    t = decider.decide(snaps[i], post=posts[i] if with_state else None).timings_ms
+                    times.append(1e-3 * (t["observation"] + t["policies"] + t["validation"]))
+                return percentiles(times[5:])
+
+            ensemble, with_pf = ensemble_ms(True), ensemble_ms(False)
+            print(f"| {name} | {label} | {alone[0]:.3f} / {alone[1]:.3f} | {ensemble[0]:.2f} / {ensemble[1]:.2f} | "
+                  f"{with_pf[0]:.2f} / {with_pf[1]:.2f} | {raw[0]:.3f} / {raw[1]:.3f} |", flush=True)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,9 @@
+# python recipes/evaluate.py runs=[multirun/train/ieee39/ssac,multirun/train/ieee39/sac] out=docs/results/ieee39
+runs: ???                 # run folders (holding policy.pt) or Hydra multirun folders
+out: reports/${now:%Y-%m-%d_%H-%M-%S}
+ensemble: true            # add the validated ensemble of every safe agent (oracle fallback)
+max_snapshots: null       # null: the whole test split
+hydra:
+  run:
+    dir: .
+  output_subdir: null

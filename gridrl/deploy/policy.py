@@ -1,0 +1,88 @@
+"""Trained policies outside the training loop: loading with layout checks, a plain deterministic
+module, and export (``torch.export`` program or TorchScript)."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from gridrl.envs import observation_size
+from gridrl.scenarios.dataset import grid_fingerprint
+from gridrl.scenarios.problem import ControlProblem
+from gridrl.training.builders import make_actor
+from gridrl.training.loop import CheckpointMismatchError
+
+POLICY_FILE = "policy.pt"
+
+
+class DeterministicPolicy(nn.Module):
+    """The actor's deterministic action, tanh(loc): (B, observation_size) float32 -> (B, n_actions) in [-1, 1].
+
+    The same numbers as the TorchRL ``ProbabilisticActor`` under ``ExplorationType.DETERMINISTIC``,
+    without TensorDict plumbing (about 10x less overhead per call at batch 1).
+    """
+
+    def __init__(self, mlp: nn.Module, n_actions: int):
+        super().__init__()
+        self.mlp = mlp
+        self.n_actions = int(n_actions)
+
+    def forward(self, observation: torch.Tensor) -> torch.Tensor:
+        return torch.tanh(self.mlp(observation)[..., : self.n_actions])
+
+
+def deterministic_policy(actor, n_actions: int) -> DeterministicPolicy:
+    """Wrap the MLP of a ``make_actor`` policy (``ProbabilisticActor`` -> ``TensorDictModule`` -> Sequential)."""
+    mlp = actor.module[0].module[0]
+    return DeterministicPolicy(mlp, n_actions).eval()
+
+
+def load_policy(path: str | Path, problem: ControlProblem | None = None) -> tuple[DeterministicPolicy, dict]:
+    """Load ``policy.pt`` written by the training loop (a run folder or the file itself).
+
+    With ``problem``, the checkpoint's grid fingerprint and observation layout must match it,
+    else ``CheckpointMismatchError`` names both. Returns (policy, meta) where meta has at least
+    grid, fingerprint, obs_size, n_actions, algo, seed.
+    """
+    path = Path(path)
+    if path.is_dir():
+        path = path / POLICY_FILE
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no trained policy here (expected the {POLICY_FILE} that recipes/train.py writes)")
+    state = torch.load(path, map_location="cpu", weights_only=False)
+    try:
+        meta, algo = dict(state["meta"]), state["config"]["algo"]
+        actor_state = state["actor"]
+    except (KeyError, TypeError) as err:
+        raise CheckpointMismatchError(f"{path}: not a gridrl policy file (missing {err})") from None
+    if problem is not None:
+        fingerprint, obs = grid_fingerprint(problem), observation_size(problem.grid)
+        n_actions = problem.grid.n_plant + len(problem.grid.controllable_loads)
+        if meta.get("fingerprint") != fingerprint or meta.get("obs_size") != obs or meta.get("n_actions") != n_actions:
+            raise CheckpointMismatchError(
+                f"{path}: policy was trained for grid {meta.get('grid')!r} (fingerprint {meta.get('fingerprint')}, "
+                f"observation size {meta.get('obs_size')}, {meta.get('n_actions')} actions), not for grid "
+                f"{problem.grid.name!r} (fingerprint {fingerprint}, observation size {obs}, {n_actions} actions)")
+    actor = make_actor(int(meta["obs_size"]), int(meta["n_actions"]), list(algo["hidden"]), algo.get("activation", "relu"))
+    actor.load_state_dict(actor_state)
+    meta["path"] = str(path)
+    return deterministic_policy(actor, int(meta["n_actions"])), meta
+
+
+def export_policy(policy: DeterministicPolicy, path: str | Path, obs_size: int, fmt: str = "export") -> Path:
+    """Write ``policy`` for serving without gridrl: ``fmt="export"`` (``torch.export``, load with
+    ``torch.export.load(path).module()``) or ``"torchscript"`` (``torch.jit.load``). Atomic."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    example = torch.zeros(2, obs_size)
+    if fmt == "export":
+        batch = torch.export.Dim("batch", min=1, max=1 << 16)
+        program = torch.export.export(policy, (example,), dynamic_shapes={"observation": {0: batch}})
+        torch.export.save(program, tmp)
+    elif fmt == "torchscript":
+        torch.jit.trace(policy, example).save(str(tmp))
+    else:
+        raise ValueError(f"export format must be 'export' or 'torchscript', got {fmt!r}")
+    tmp.replace(path)
+    return path

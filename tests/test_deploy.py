@@ -1,0 +1,106 @@
+"""Deployment: exported policies match the PyTorch policy, and validated ensemble decisions are safe."""
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from gridrl.deploy import EnsembleDecider, Snapshot, SnapshotError, deterministic_policy, export_policy, load_policy
+from gridrl.envs import observation_size
+from gridrl.scenarios.dataset import DatasetConfig, grid_fingerprint, make_dataset
+from gridrl.training.builders import make_actor, normalizers
+from gridrl.training.loop import CheckpointMismatchError, save_policy
+
+HIDDEN = [32, 32]
+
+
+def _actor(grid, seed: int):
+    torch.manual_seed(seed)
+    n_obs = observation_size(grid)
+    actor = make_actor(n_obs, grid.n_plant, HIDDEN)
+    for norm in normalizers(actor):
+        norm.set_statistics(torch.randn(n_obs), torch.rand(n_obs) + 0.5)
+    return actor
+
+
+def _save(tmp_path, problem, seed: int, **meta_overrides):
+    grid = problem.grid
+    meta = {"grid": grid.name, "fingerprint": grid_fingerprint(problem), "obs_size": observation_size(grid),
+            "n_actions": grid.n_plant, "algo": "ssac", "seed": seed, **meta_overrides}
+    path = tmp_path / f"run{seed}"
+    path.mkdir()
+    save_policy(path / "policy.pt", _actor(grid, seed), meta, {"algo": {"hidden": HIDDEN, "activation": "relu"}})
+    return path
+
+
+@pytest.fixture(scope="module")
+def test_split(grid, tmp_path_factory):
+    _, test, _ = make_dataset(grid, DatasetConfig(n_snapshots=41, test_size=40, seed=5, chunk_size=41), progress=False)
+    return test
+
+
+def test_plain_and_exported_policies_match_the_torchrl_actor(grid, tmp_path):
+    actor = _actor(grid, 0)
+    policy = deterministic_policy(actor, grid.n_plant)
+    obs = torch.randn(7, observation_size(grid))
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        reference = actor(TensorDict({"observation": obs}, [7]))["action"]
+        plain = policy(obs)
+    assert torch.allclose(plain, reference, atol=1e-6)
+    exported = torch.export.load(export_policy(policy, tmp_path / "policy.pt2", observation_size(grid))).module()
+    scripted = torch.jit.load(str(export_policy(policy, tmp_path / "policy.ts", observation_size(grid), fmt="torchscript")))
+    for served in (exported, scripted):
+        assert torch.allclose(served(obs), reference, atol=1e-6)
+        assert torch.allclose(served(obs[:1]), reference[:1], atol=1e-6)  # batch size is dynamic
+    with pytest.raises(ValueError, match="onnx"):
+        export_policy(policy, tmp_path / "x", observation_size(grid), fmt="onnx")
+
+
+def test_policy_from_another_layout_is_refused(problem, tmp_path):
+    good = _save(tmp_path, problem, 1)
+    policy, meta = load_policy(good, problem)
+    assert meta["seed"] == 1 and isinstance(policy, torch.nn.Module)
+    bad = _save(tmp_path, problem, 2, fingerprint="0123abcd", grid="ieee118")
+    with pytest.raises(CheckpointMismatchError, match="ieee118.*0123abcd"):
+        load_policy(bad, problem)
+    with pytest.raises(FileNotFoundError, match="policy.pt"):
+        load_policy(tmp_path / "nowhere", problem)
+
+
+def test_validated_ensemble_never_executes_an_overflow_where_the_oracle_is_feasible(problem, tmp_path, test_split):
+    decider = EnsembleDecider.from_runs(problem, [_save(tmp_path, problem, s) for s in (3, 4, 5)])
+    oracle_feasible = test_split["oracle", "feasible"].numpy()
+    sources = []
+    for i in range(test_split.batch_size[0]):
+        decision = decider.decide(test_split[i])
+        sources.append(decision.source)
+        assert len(decision.candidates) == 3
+        # independent re-check of what would be executed
+        snap = Snapshot.from_mapping(test_split[i])
+        check = problem.solve(snap.inputs(decision.gen_setpoint_mw[None], decision.shed_mw[None]))
+        executed_ok = bool(check.converged[0] and problem.overflow_count(check)[0] == 0 and problem.frequency_ok(check)[0])
+        assert executed_ok == decision.feasible
+        if oracle_feasible[i]:
+            assert decision.feasible and decision.overflow_count == 0
+        if decision.source.startswith("agent"):
+            assert decision.reason == "" and decision.action.shape == (problem.grid.n_plant,)
+        else:
+            assert decision.action is None and "no agent action passed validation" in decision.reason
+    assert oracle_feasible.mean() > 0.9
+    assert any(not s.startswith("agent") for s in sources)  # untrained agents do need the fallback
+
+
+def test_bad_snapshots_are_refused(problem, tmp_path, test_split):
+    decider = EnsembleDecider.from_runs(problem, [_save(tmp_path, problem, 6)], fallback="benchmark")
+    row = {k: test_split[0][k].numpy().copy() for k in ("gen_setpoint_mw", "load_p_mw", "load_q_mvar", "hvdc_post_mw")}
+    row["load_p_mw"][4] = np.nan
+    with pytest.raises(SnapshotError, match=r"load_p_mw is not finite at rows \[4\]"):
+        decider.decide(row)
+    row["load_p_mw"] = row["load_p_mw"][:-1]
+    with pytest.raises(SnapshotError, match="load_p_mw has shape"):
+        decider.decide(row)
+    with pytest.raises(SnapshotError, match="missing"):
+        decider.decide({"load_p_mw": row["load_p_mw"]})
+    ok = {k: test_split[0][k].numpy() for k in ("gen_setpoint_mw", "load_p_mw", "load_q_mvar", "hvdc_post_mw")}
+    decision = decider.decide(ok)
+    assert decision.source in ("agent 0", "benchmark") and set(decision.timings_ms) >= {"observation", "policies", "total"}

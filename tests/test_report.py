@@ -1,0 +1,39 @@
+"""The evaluation report: agents evaluated on the test split, baselines, tables, JSON and figures."""
+import json
+
+import numpy as np
+
+from gridrl.report import make_report
+from gridrl.training.loop import train
+from tests.conftest import train_cfg
+
+
+def test_report_for_two_seeds_and_plain_sac(tmp_path):
+    common = ["collector.total_frames=512", "eval.every_frames=256", "dataset.n_test=30", "dataset.oracle=true"]
+    runs = tmp_path / "multirun"
+    results = {}
+    for algo, seed in (("ssac", 1), ("ssac", 2), ("sac", 1)):
+        results[(algo, seed)] = train(train_cfg(tmp_path, f"seed={seed}", f"algo={algo}", *common), runs / algo / f"seed{seed}")
+    out = tmp_path / "report"
+    report = make_report([runs], out, command="pytest")
+    for name in ("report.md", "report.json", "agents.csv", *report["figures"]):
+        assert (out / name).stat().st_size > 0
+    data = json.loads((out / "report.json").read_text())
+    assert [(a["algo"], a["seed"]) for a in data["agents"]] == [("sac", 1), ("ssac", 1), ("ssac", 2)]
+    for agent in data["agents"]:
+        trained = results[(agent["algo"], agent["seed"])]
+        # the report re-evaluates the saved policy on the same split: the training run's own final evaluation
+        assert agent["total_cases"] == trained["total_cases"] == 30
+        assert agent["unsolved_frequency"] == trained["unsolved_frequency"]
+        assert agent["unsolved_flows"] == trained["unsolved_flows"]
+        assert np.isclose(agent["success_rate"], trained["success_rate"])
+        assert 0.0 <= agent["success_rate"] <= 1.0 and agent["mean_decision_ms"] > 0
+        assert np.isfinite(agent["mean_loss_diff_pct"])
+    bench, oracle, ensemble = data["baselines"]
+    assert bench["success_rate"] < 0.2 and oracle["success_rate"] > 0.9  # the premise on ieee39
+    assert ensemble["label"].startswith("validated ensemble of 2")
+    assert ensemble["overflow_where_oracle_feasible"] == 0
+    assert ensemble["success_rate"] >= oracle["success_rate"]
+    assert sum(ensemble["decisions_by_source"].values()) == 30
+    md = (out / "report.md").read_text()
+    assert "Table II" in md and "Table III" in md and md.count("| ssac seed") >= 2
