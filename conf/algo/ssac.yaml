@@ -4,6 +4,7 @@ safe: true
 hidden: [256, 256]
 activation: relu
 normalize_observation: 4096  # standardise observations with statistics of this many reset states (0: off)
+policy_average_decay: 0.998  # evaluate and save a Polyak average of the actor (0: the live actor)
 value_network: false      # true: SAC v1 with a state-value network (paper eqs. 8-11)
 gamma: 0.99
 tau: 0.005

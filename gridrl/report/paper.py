@@ -278,6 +278,10 @@ def _markdown(report: dict, counts: dict) -> str:
                   "|---|---|---|---|"]
         lines += [f"| {a['label']} | {a['train_frames']} | {a['train_seconds']:.0f} | {a['train_cost_cumulative']:.0f} |"
                   for a in train]
-        lines.append("")
+        by_algo: dict[str, list[float]] = {}
+        for a in train:
+            by_algo.setdefault(a["algo"], []).append(float(a["train_cost_cumulative"]))
+        lines += ["", "Mean cumulative training cost over seeds: " + "; ".join(
+            f"{algo} {np.mean(v):.0f} (min {np.min(v):.0f}, max {np.max(v):.0f}, {len(v)} seeds)" for algo, v in by_algo.items()), ""]
     lines += ["## Figures", ""] + [f"![{name}]({name})" for name in report["figures"]] + [""]
     return "\n".join(lines)

@@ -1,6 +1,8 @@
 """``make_*`` builders that the Hydra recipes wire together (networks, loss, env, collector, buffer)."""
 from __future__ import annotations
 
+import copy
+
 import torch
 from tensordict.nn import NormalParamExtractor, TensorDictModule
 from torch import nn
@@ -50,6 +52,30 @@ def observation_statistics(observations: torch.Tensor, min_std: float = 1e-3) ->
 
 def normalizers(module: nn.Module) -> list[NormalizedMLP]:
     return [m for m in module.modules() if isinstance(m, NormalizedMLP)]
+
+
+class PolicyAverage:
+    """Exponential moving average (Polyak averaging) of an actor's parameters.
+
+    ``decay`` per gradient update (0.998: a window of about 500 updates). The averaged actor is the
+    one evaluated and saved: late in training the live actor keeps chasing the critic's noise and
+    its deterministic action jitters by a few percent of the reserves from one evaluation to the
+    next, which decides success when the frequency band is narrow; the average does not.
+    """
+
+    def __init__(self, actor: nn.Module, decay: float):
+        if not 0.0 <= decay < 1.0:
+            raise ValueError(f"policy average decay must be in [0, 1), got {decay}")
+        self.decay = float(decay)
+        self.actor = copy.deepcopy(actor)
+        self._live = list(actor.parameters())
+        self._average = list(self.actor.parameters())
+        for param in self._average:
+            param.requires_grad_(False)
+
+    @torch.no_grad()
+    def update(self) -> None:
+        torch._foreach_lerp_(self._average, self._live, 1.0 - self.decay)
 
 
 def make_actor(obs_size: int, n_actions: int, hidden: list[int], activation: str = "relu") -> ProbabilisticActor:

@@ -18,7 +18,8 @@ from gridrl.grid import build_grid
 from gridrl.grid.overlay import REPO_CONF
 from gridrl.scenarios.dataset import DatasetConfig, grid_fingerprint, load_dataset, make_dataset
 from gridrl.scenarios.problem import ControlProblem
-from gridrl.training.builders import (TRANSITION_KEYS, make_collector, make_loss, make_replay_buffer, make_train_env,
+from gridrl.envs.transforms import REWARD_VARIANTS
+from gridrl.training.builders import (ACTIVATIONS, TRANSITION_KEYS, PolicyAverage, make_collector, make_loss, make_replay_buffer, make_train_env,
                                      observation_statistics)
 from gridrl.training.evaluation import decision_time_ms, evaluate_policy, hardware
 
@@ -94,8 +95,31 @@ def annealed_lr(cfg: DictConfig, frames: int, seconds: float) -> float:
     return lr + (float(lr_end) - lr) * min(progress, 1.0)
 
 
+def validate_config(cfg: DictConfig) -> None:
+    """Refuse values that would only fail later in a run, naming the key (Hydra already refuses
+    unknown keys and groups)."""
+    positive = ["collector.frames_per_batch", "collector.total_frames", "optim.batch_size", "optim.lr",
+                "buffer.size", "eval.every_frames", "eval.n_snapshots", "env.batch_size", "env.max_steps",
+                "env.freq_tolerance_hz", "dataset.n_test"]
+    for key in positive:
+        value = OmegaConf.select(cfg, key)
+        if not isinstance(value, (int, float)) or isinstance(value, bool) or value <= 0:
+            raise ValueError(f"config {key}={value!r}: must be a positive number")
+    if float(cfg.optim.utd_ratio) <= 0:
+        raise ValueError(f"config optim.utd_ratio={cfg.optim.utd_ratio!r}: must be positive")
+    choices = {"env.reward.variant": REWARD_VARIANTS, "env.reward.c_sys": ("loss_mw", "production_cost"),
+               "algo.lagrange_updater": ("gradient", "pid"), "algo.cost_estimate": ("critic", "episodes"),
+               "algo.activation": tuple(ACTIVATIONS)}
+    for key, allowed in choices.items():
+        if OmegaConf.select(cfg, key) not in allowed:
+            raise ValueError(f"config {key}={OmegaConf.select(cfg, key)!r}: must be one of {list(allowed)}")
+    if cfg.dataset.path and not Path(cfg.dataset.path).exists():
+        raise FileNotFoundError(f"config dataset.path={cfg.dataset.path!r}: no such dataset")
+
+
 def train(cfg: DictConfig, run_dir: Path) -> dict:
     """Train one agent; returns the final evaluation (Table II row) and writes logs/checkpoints in run_dir."""
+    validate_config(cfg)
     torch.manual_seed(int(cfg.seed))
     np.random.seed(int(cfg.seed))
     torch.set_num_threads(int(cfg.torch_threads))
@@ -123,6 +147,9 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
                                                                   seed=int(cfg.seed) + 1_000_003))
     actor, loss, target_updater = make_loss(cfg.algo, obs_size, n_actions, horizon=int(cfg.env.max_steps),
                                             obs_stats=obs_stats)
+    decay = float(cfg.algo.get("policy_average_decay") or 0.0)
+    average = PolicyAverage(actor, decay) if decay > 0 else None
+    policy = average.actor if average is not None else actor  # what is evaluated and saved
     optim = torch.optim.Adam(loss.optimizer_param_groups(), lr=float(cfg.optim.lr))
     buffer = make_replay_buffer(cfg.buffer, cfg.optim.batch_size)
     meta = {"grid": grid.name, "fingerprint": fingerprint, "obs_size": obs_size, "n_actions": n_actions,
@@ -135,6 +162,8 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
         loss.load_state_dict(state["loss"])
         optim.load_state_dict(state["optim"])
         target_updater.init_ = True
+        if average is not None and state.get("policy_average") is not None:
+            average.actor.load_state_dict(state["policy_average"])
         if state.get("buffer") is not None:
             buffer.extend(state["buffer"])
         frames, history = state["frames"], state["history"]
@@ -190,11 +219,13 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
                 optim.step()
                 loss.project_lagrange_()
                 target_updater.step()
+                if average is not None:
+                    average.update()
             last_losses = {k: float(out[k].detach()) for k in ("loss_actor", "loss_qvalue", "loss_cost_qvalue", "alpha", "lagrange")}
         collector.update_policy_weights_()
         if frames >= next_eval or frames >= total:
             next_eval += int(cfg.eval.every_frames)
-            ev = evaluate_policy(actor, grid, problem, test, cfg.env, max_snapshots=int(cfg.eval.n_snapshots))
+            ev = evaluate_policy(policy, grid, problem, test, cfg.env, max_snapshots=int(cfg.eval.n_snapshots))
             row = {"frames": frames, "eval_success_rate": ev["success_rate"], "eval_return": ev["mean_return"],
                    "eval_cost": ev["mean_cost"], "eval_unsolved_frequency": ev["unsolved_frequency"],
                    "eval_unsolved_flows": ev["unsolved_flows"], "train_cost_cumulative": train_cost,
@@ -211,6 +242,7 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
             bar.set_postfix(success=f"{ev['success_rate']:.3f}", ret=f"{ev['mean_return']:.2f}", lam=f"{row['lagrange']:.3f}")
             save_checkpoint(ckpt_path, {"loss": loss.state_dict(), "optim": optim.state_dict(), "frames": frames,
                                         "history": history, "torch_rng": torch.get_rng_state(), "meta": meta,
+                                        "policy_average": average.actor.state_dict() if average is not None else None,
                                         "config": OmegaConf.to_container(cfg, resolve=True),
                                         "buffer": buffer[:] if cfg.checkpoint.save_buffer and len(buffer) else None})
             if float(cfg.time_budget_s) > 0 and row["seconds"] > float(cfg.time_budget_s):
@@ -219,8 +251,8 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
     collector.shutdown()
     csv_file.close()
     tb.close()
-    final = evaluate_policy(actor, grid, problem, test, cfg.env)
-    final["mean_decision_ms"] = decision_time_ms(actor, torch.as_tensor(np.zeros((1, obs_size), np.float32)))
+    final = evaluate_policy(policy, grid, problem, test, cfg.env)
+    final["mean_decision_ms"] = decision_time_ms(policy, torch.as_tensor(np.zeros((1, obs_size), np.float32)))
     final["hardware"] = hardware()
     final["seed"] = int(cfg.seed)
     final["algo"] = cfg.algo.name
@@ -230,7 +262,7 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
     final["dropped_nonfinite_transitions"] = dropped
     per = final.pop("per_snapshot")
     np.savez(run_dir / "eval_per_snapshot.npz", **per)
-    save_policy(run_dir / "policy.pt", actor, meta, OmegaConf.to_container(cfg, resolve=True))
+    save_policy(run_dir / "policy.pt", policy, meta, OmegaConf.to_container(cfg, resolve=True))
     (run_dir / "result.json").write_text(json.dumps(final, indent=2))
     return final
 
