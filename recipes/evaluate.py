@@ -4,6 +4,7 @@ import sys
 from pathlib import Path
 
 import hydra
+import torch
 from hydra.utils import to_absolute_path
 from omegaconf import DictConfig
 
@@ -12,6 +13,7 @@ from gridrl.report import make_report
 
 @hydra.main(version_base=None, config_path="../conf", config_name="evaluate")
 def main(cfg: DictConfig) -> None:
+    torch.set_num_threads(int(cfg.torch_threads))
     runs = [to_absolute_path(str(r)) for r in (cfg.runs if not isinstance(cfg.runs, str) else [cfg.runs])]
     out = Path(to_absolute_path(str(cfg.out)))
     report = make_report(runs, out, ensemble=bool(cfg.ensemble), max_snapshots=cfg.max_snapshots,

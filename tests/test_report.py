@@ -16,7 +16,7 @@ def test_report_for_two_seeds_and_plain_sac(tmp_path):
         results[(algo, seed)] = train(train_cfg(tmp_path, f"seed={seed}", f"algo={algo}", *common), runs / algo / f"seed{seed}")
     out = tmp_path / "report"
     report = make_report([runs], out, command="pytest")
-    for name in ("report.md", "report.json", "agents.csv", *report["figures"]):
+    for name in ("report.md", "report.json", "agents.csv", "training_curves.csv", *report["figures"]):
         assert (out / name).stat().st_size > 0
     data = json.loads((out / "report.json").read_text())
     assert [(a["algo"], a["seed"]) for a in data["agents"]] == [("sac", 1), ("ssac", 1), ("ssac", 2)]

@@ -1,7 +1,7 @@
 # SSAC with networks sized for 2 CPU cores (the paper's Table I is algo=ssac_paper)
 name: ssac
 safe: true
-hidden: [256, 256]
+hidden: [128, 128]
 activation: relu
 normalize_observation: 4096  # standardise observations with statistics of this many reset states (0: off)
 policy_average_decay: 0.998  # evaluate and save a Polyak average of the actor (0: the live actor)

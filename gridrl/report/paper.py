@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import csv
 import json
+import os
 import time
 from pathlib import Path
 
@@ -96,6 +97,21 @@ def _training_curves(runs: list[dict]) -> dict[str, dict]:
     return curves
 
 
+def _write_training_log(path: Path, agents: list[dict]) -> None:
+    """Every run's periodic evaluations (progress.csv) in one file, tagged with algo and seed."""
+    fields = ("algo", "seed", "frames", "eval_success_rate", "eval_return", "eval_unsolved_frequency",
+              "eval_unsolved_flows", "train_cost_cumulative", "lagrange", "seconds")
+    with open(path, "w", newline="") as out:
+        writer = csv.DictWriter(out, fieldnames=fields, extrasaction="ignore")
+        writer.writeheader()
+        for agent in agents:
+            progress = Path(agent["path"]) / "progress.csv"
+            if progress.is_file():
+                with open(progress) as f:
+                    for row in csv.DictReader(f):
+                        writer.writerow({**row, "algo": agent["algo"], "seed": agent["seed"]})
+
+
 def _figures(out_dir: Path, agents: list[dict], curves: dict, per: dict, oracle_diff: np.ndarray) -> list[str]:
     import matplotlib
 
@@ -147,6 +163,8 @@ def make_report(run_paths: list[str | Path], out_dir: str | Path, ensemble: bool
     out_dir.mkdir(parents=True, exist_ok=True)
     runs = find_runs(run_paths)
     states = [torch.load(r / "policy.pt", map_location="cpu", weights_only=False) for r in runs]
+    order = sorted(range(len(runs)), key=lambda i: (str(states[i]["meta"].get("algo")), int(states[i]["meta"].get("seed", 0))))
+    runs, states = [runs[i] for i in order], [states[i] for i in order]
     cfg: DictConfig = OmegaConf.create(states[0]["config"])
     grid = grid_from_cfg(cfg.grid)
     problem = ControlProblem(grid, freq_tolerance_hz=float(cfg.env.freq_tolerance_hz))
@@ -210,6 +228,9 @@ def make_report(run_paths: list[str | Path], out_dir: str | Path, ensemble: bool
 
     curves = _training_curves(agents)
     figures = _figures(out_dir, agents, curves, per, oracle_diff)
+    _write_training_log(out_dir / "training_curves.csv", agents)
+    for agent in agents:
+        agent["path"] = os.path.relpath(agent["path"]) if Path(agent["path"]).resolve().is_relative_to(Path.cwd()) else agent["path"]
     report = {"grid": grid.name, "test_snapshots": n, "freq_tolerance_hz": problem.freq_tolerance_hz,
               "hardware": hardware(), "command": command, "agents": agents, "baselines": baselines,
               "figures": figures}
