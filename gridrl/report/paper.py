@@ -130,9 +130,10 @@ def _figures(out_dir: Path, agents: list[dict], curves: dict, per: dict, oracle_
     names.append("fig4_training_return.png")
 
     fig, ax = plt.subplots(figsize=(6, 3.5))
-    for agent in agents:
+    colors = plt.cm.tab20(np.linspace(0, 1, max(len(agents), 1)))
+    for agent, color in zip(agents, colors):
         ret = per[agent["label"]]["episode_reward"]
-        ax.plot(np.cumsum(ret) / np.arange(1, len(ret) + 1), label=agent["label"])
+        ax.plot(np.cumsum(ret) / np.arange(1, len(ret) + 1), label=agent["label"], color=color)
     ax.set_xlabel("test snapshot"), ax.set_ylabel("average return so far"), ax.set_title("Fig. 5: return during testing")
     ax.legend(fontsize=7)
     fig.tight_layout(), fig.savefig(out_dir / "fig5_testing_return.png", dpi=120), plt.close(fig)
@@ -144,8 +145,10 @@ def _figures(out_dir: Path, agents: list[dict], curves: dict, per: dict, oracle_
     lo = min(np.nanmin(v) for v in series.values())
     hi = max(np.nanmax(v) for v in series.values())
     bins = np.linspace(lo, hi, 40)
-    for label, values in series.items():
-        ax.hist(values[np.isfinite(values)], bins=bins, histtype="step", label=label)
+    colors = plt.cm.tab20(np.linspace(0, 1, max(len(series) - 1, 1)))
+    for i, (label, values) in enumerate(series.items()):
+        style = {"color": "k", "lw": 2.0} if label == "oracle" else {"color": colors[i]}
+        ax.hist(values[np.isfinite(values)], bins=bins, histtype="step", label=label, **style)
     ax.set_xlabel("loss difference vs benchmark, eq. 23 (%)"), ax.set_ylabel("test snapshots")
     ax.set_title("Fig. 6: difference in system loss"), ax.legend(fontsize=7)
     fig.tight_layout(), fig.savefig(out_dir / "fig6_loss_difference.png", dpi=120), plt.close(fig)
