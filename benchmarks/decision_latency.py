@@ -3,7 +3,8 @@
 Run: python benchmarks/decision_latency.py [--grids ieee39,ieee118,activsg2000] [--repeats 200]
 
 Policies have random weights (latency does not depend on training) with the default network
-(128, 128) and the paper's (2048, 1024, 512); the policy alone is also timed with 2 torch threads. "ensemble + validation" is ``EnsembleDecider.decide``
+(128, 128) and the paper's (2048, 1024, 512); the policy alone is also timed with 2 torch threads
+and as an int8 copy (``quantize_policy``, one thread). "ensemble + validation" is ``EnsembleDecider.decide``
 with five agents: observation, five forward passes, one batched AC power flow of the five
 proposals, ranking; "(+ state PF)" also solves the snapshot's own post-disturbance state first
 (when the caller does not pass it in). A fallback's time is left out (the decision's own
@@ -16,7 +17,7 @@ import time
 import numpy as np
 import torch
 
-from gridrl.deploy import EnsembleDecider, Snapshot, deterministic_policy
+from gridrl.deploy import EnsembleDecider, Snapshot, deterministic_policy, quantize_policy
 from gridrl.envs import observation_size
 from gridrl.grid import load_grid
 from gridrl.scenarios.problem import ControlProblem
@@ -50,8 +51,9 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(1)
     print("torch threads: 1 unless said; milliseconds, p50 / p99")
-    print("| grid | network | policy alone | policy alone, 2 threads | ensemble of 5 + validation | (+ state PF) | raw ac_pf |")
-    print("|---|---|---|---|---|---|---|")
+    print("| grid | network | policy alone | policy alone, 2 threads | policy alone, int8 | ensemble of 5 + validation "
+          "| (+ state PF) | raw ac_pf |")
+    print("|---|---|---|---|---|---|---|---|")
     for name in args.grids.split(","):
         grid = load_grid(name)
         problem = ControlProblem(grid)
@@ -73,6 +75,8 @@ def main() -> None:
                 torch.set_num_threads(2)
                 alone2 = time_calls(lambda: policies[0](obs), args.repeats)
                 torch.set_num_threads(1)
+                int8 = quantize_policy(policies[0])
+                alone8 = time_calls(lambda: int8(obs), args.repeats)
             decider = EnsembleDecider(problem, policies, fallback="benchmark")
 
             def ensemble_ms(with_state: bool) -> tuple[float, float]:
@@ -84,7 +88,7 @@ def main() -> None:
                 return percentiles(times[5:])
 
             ensemble, with_pf = ensemble_ms(True), ensemble_ms(False)
-            print(f"| {name} | {label} | {alone[0]:.3f} / {alone[1]:.3f} | {alone2[0]:.3f} / {alone2[1]:.3f} | {ensemble[0]:.2f} / {ensemble[1]:.2f} | "
+            print(f"| {name} | {label} | {alone[0]:.3f} / {alone[1]:.3f} | {alone2[0]:.3f} / {alone2[1]:.3f} | {alone8[0]:.3f} / {alone8[1]:.3f} | {ensemble[0]:.2f} / {ensemble[1]:.2f} | "
                   f"{with_pf[0]:.2f} / {with_pf[1]:.2f} | {raw[0]:.3f} / {raw[1]:.3f} |", flush=True)
 
 

@@ -5,7 +5,8 @@ import torch
 from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from gridrl.deploy import EnsembleDecider, Snapshot, SnapshotError, deterministic_policy, export_policy, load_policy
+from gridrl.deploy import (EnsembleDecider, Snapshot, SnapshotError, deterministic_policy, export_policy, load_policy,
+                           quantize_policy)
 from gridrl.envs import observation_size
 from gridrl.scenarios.dataset import DatasetConfig, grid_fingerprint, make_dataset
 from gridrl.training.builders import make_actor, normalizers
@@ -54,6 +55,18 @@ def test_plain_and_exported_policies_match_the_torchrl_actor(grid, tmp_path):
         assert torch.allclose(served(obs[:1]), reference[:1], atol=1e-6)  # batch size is dynamic
     with pytest.raises(ValueError, match="onnx"):
         export_policy(policy, tmp_path / "x", observation_size(grid), fmt="onnx")
+
+
+def test_int8_policy_stays_close_and_is_validated_like_any_other(problem, test_split):
+    grid = problem.grid
+    policy = deterministic_policy(_actor(grid, 7), grid.n_plant)
+    quantized = quantize_policy(policy)
+    obs = torch.randn(64, observation_size(grid))
+    with torch.no_grad():
+        gap = (quantized(obs) - policy(obs)).abs().max().item()
+    assert 0.0 < gap < 0.05  # int8 weights really are used, and the actions barely move
+    decision = EnsembleDecider(problem, [quantized]).decide(test_split[0])
+    assert decision.candidates[0]["agent"] == 0 and (decision.feasible or decision.source != "agent 0")
 
 
 def test_policy_from_another_layout_is_refused(problem, tmp_path):

@@ -4,7 +4,7 @@
 falls back to the optimisation oracle (or the benchmark); ``load_policy`` / ``export_policy`` move
 policies out of training runs."""
 from gridrl.deploy.decider import Decision, EnsembleDecider, Snapshot, SnapshotError
-from gridrl.deploy.policy import DeterministicPolicy, deterministic_policy, export_policy, load_policy
+from gridrl.deploy.policy import DeterministicPolicy, deterministic_policy, export_policy, load_policy, quantize_policy
 
 __all__ = ["Decision", "EnsembleDecider", "Snapshot", "SnapshotError", "DeterministicPolicy", "deterministic_policy",
-           "export_policy", "load_policy"]
+           "export_policy", "load_policy", "quantize_policy"]
