@@ -10,12 +10,15 @@ from gridrl.training.loop import table_ii, train
 
 @hydra.main(version_base=None, config_path="../conf", config_name="train")
 def main(cfg: DictConfig) -> float:
-    result = train(cfg, Path(HydraConfig.get().runtime.output_dir))
+    run_dir = Path(HydraConfig.get().runtime.output_dir)
+    result = train(cfg, run_dir)
     print(f"\nEvaluation on {result['total_cases']} held-out snapshots ({result['hardware']}):")
     print(table_ii([result]))
     print(f"mean loss difference vs benchmark (eq. 23): {result['mean_loss_diff_pct']:.3f} %; "
           f"overflows met while training: {result['train_cost_cumulative']:.0f}; "
           f"{result['train_frames']} env steps in {result['train_seconds']:.0f} s")
+    print(f"full report (Tables II-III, figures, oracle, validated ensemble): "
+          f"python recipes/evaluate.py runs=[{run_dir}] out={run_dir}/report")
     return result["success_rate"]
 
 
