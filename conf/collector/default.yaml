@@ -1,4 +1,4 @@
 frames_per_batch: 64
 total_frames: 40000      # about 8 min with 1 core per run (two runs side by side on the 2 cores)
-init_random_frames: 1000
+init_random_frames: 1024     # a multiple of frames_per_batch (the collector rounds up anyway)
 num_workers: 1            # > 1: MultiSyncCollector over env processes

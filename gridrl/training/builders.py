@@ -148,8 +148,9 @@ def make_train_env(grid, problem, env_cfg, dataset=None, seed: int = 0):
 
 def make_collector(env_fn, policy, collector_cfg, total_frames: int, init_random_frames: int):
     """``Collector`` on one env process, ``MultiSyncCollector`` when ``num_workers > 1``."""
+    # the policy reads only "observation": no InitTracker or other policy-side transforms to register
     common = dict(frames_per_batch=int(collector_cfg.frames_per_batch), total_frames=total_frames,
-                  init_random_frames=init_random_frames, device="cpu")
+                  init_random_frames=init_random_frames, device="cpu", auto_register_policy_transforms=False)
     if int(collector_cfg.num_workers) > 1:
         return MultiSyncCollector([EnvCreator(env_fn)] * int(collector_cfg.num_workers), policy, **common)
     return Collector(env_fn(), policy, **common)
