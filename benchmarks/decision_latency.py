@@ -12,7 +12,6 @@ proposals, ranking; "(+ state PF)" also solves the snapshot's own post-disturban
 Peer in the same run: one raw lightsim2grid ``ac_pf`` of the grid.
 """
 import argparse
-import time
 
 import numpy as np
 import torch
@@ -23,24 +22,17 @@ from gridrl.grid import load_grid
 from gridrl.scenarios.problem import ControlProblem
 from gridrl.scenarios.sampler import SnapshotSampler
 from gridrl.training.builders import make_actor
+from gridrl.training.evaluation import call_times_ms
 
 NETWORKS = {"default (128, 128)": [128, 128], "paper (2048, 1024, 512)": [2048, 1024, 512]}
 
 
-def percentiles(times_s: list[float]) -> tuple[float, float]:
-    ms = 1e3 * np.asarray(times_s)
-    return float(np.percentile(ms, 50)), float(np.percentile(ms, 99))
+def percentiles(times_ms) -> tuple[float, float]:
+    return float(np.percentile(times_ms, 50)), float(np.percentile(times_ms, 99))
 
 
 def time_calls(fn, repeats: int) -> tuple[float, float]:
-    for _ in range(5):
-        fn()
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return percentiles(times)
+    return percentiles(call_times_ms(fn, repeats))
 
 
 def main() -> None:
@@ -84,7 +76,7 @@ def main() -> None:
                 for r in range(max(args.repeats // 4, 20) + 5):
                     i = r % len(snaps)
                     t = decider.decide(snaps[i], post=posts[i] if with_state else None).timings_ms
-                    times.append(1e-3 * (t["observation"] + t["policies"] + t["validation"]))
+                    times.append(t["observation"] + t["policies"] + t["validation"])
                 return percentiles(times[5:])
 
             ensemble, with_pf = ensemble_ms(True), ensemble_ms(False)

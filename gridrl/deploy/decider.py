@@ -139,7 +139,7 @@ class EnsembleDecider:
 
     def _feasible(self, res: PowerFlowResult) -> tuple[np.ndarray, np.ndarray]:
         count = self.problem.overflow_count(res)
-        ok = res.converged & (count == 0) & self.problem.frequency_ok(res)
+        ok = self.problem.solved(res, count)
         return ok, count
 
     def _objective(self, res: PowerFlowResult) -> np.ndarray:

@@ -11,7 +11,7 @@ from gridrl.envs import observation_size
 from gridrl.scenarios.dataset import grid_fingerprint
 from gridrl.scenarios.problem import ControlProblem
 from gridrl.training.builders import make_actor
-from gridrl.training.loop import CheckpointMismatchError
+from gridrl.training.loop import CheckpointMismatchError, check_layout
 
 POLICY_FILE = "policy.pt"
 
@@ -38,6 +38,33 @@ def deterministic_policy(actor, n_actions: int) -> DeterministicPolicy:
     return DeterministicPolicy(mlp, n_actions).eval()
 
 
+def read_policy_file(path: str | Path) -> tuple[Path, dict]:
+    """The ``policy.pt`` that the training loop writes (a run folder or the file itself) and its content."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / POLICY_FILE
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no trained policy here (expected the {POLICY_FILE} that recipes/train.py writes)")
+    return path, torch.load(path, map_location="cpu", weights_only=False)
+
+
+def policy_from_state(state: dict, path: Path, problem: ControlProblem | None = None) -> tuple[DeterministicPolicy, dict]:
+    """The deterministic policy in a ``read_policy_file`` content; see ``load_policy``."""
+    try:
+        meta, algo = dict(state["meta"]), state["config"]["algo"]
+        actor_state = state["actor"]
+    except (KeyError, TypeError) as err:
+        raise CheckpointMismatchError(f"{path}: not a gridrl policy file (missing {err})") from None
+    if problem is not None:
+        grid = problem.grid
+        check_layout(path, meta, grid_fingerprint(problem), observation_size(grid),
+                     grid.n_plant + len(grid.controllable_loads), target=f"grid {grid.name!r}")
+    actor = make_actor(int(meta["obs_size"]), int(meta["n_actions"]), list(algo["hidden"]), algo.get("activation", "relu"))
+    actor.load_state_dict(actor_state)
+    meta["path"] = str(path)
+    return deterministic_policy(actor, int(meta["n_actions"])), meta
+
+
 def load_policy(path: str | Path, problem: ControlProblem | None = None) -> tuple[DeterministicPolicy, dict]:
     """Load ``policy.pt`` written by the training loop (a run folder or the file itself).
 
@@ -45,29 +72,8 @@ def load_policy(path: str | Path, problem: ControlProblem | None = None) -> tupl
     else ``CheckpointMismatchError`` names both. Returns (policy, meta) where meta has at least
     grid, fingerprint, obs_size, n_actions, algo, seed.
     """
-    path = Path(path)
-    if path.is_dir():
-        path = path / POLICY_FILE
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: no trained policy here (expected the {POLICY_FILE} that recipes/train.py writes)")
-    state = torch.load(path, map_location="cpu", weights_only=False)
-    try:
-        meta, algo = dict(state["meta"]), state["config"]["algo"]
-        actor_state = state["actor"]
-    except (KeyError, TypeError) as err:
-        raise CheckpointMismatchError(f"{path}: not a gridrl policy file (missing {err})") from None
-    if problem is not None:
-        fingerprint, obs = grid_fingerprint(problem), observation_size(problem.grid)
-        n_actions = problem.grid.n_plant + len(problem.grid.controllable_loads)
-        if meta.get("fingerprint") != fingerprint or meta.get("obs_size") != obs or meta.get("n_actions") != n_actions:
-            raise CheckpointMismatchError(
-                f"{path}: policy was trained for grid {meta.get('grid')!r} (fingerprint {meta.get('fingerprint')}, "
-                f"observation size {meta.get('obs_size')}, {meta.get('n_actions')} actions), not for grid "
-                f"{problem.grid.name!r} (fingerprint {fingerprint}, observation size {obs}, {n_actions} actions)")
-    actor = make_actor(int(meta["obs_size"]), int(meta["n_actions"]), list(algo["hidden"]), algo.get("activation", "relu"))
-    actor.load_state_dict(actor_state)
-    meta["path"] = str(path)
-    return deterministic_policy(actor, int(meta["n_actions"])), meta
+    path, state = read_policy_file(path)
+    return policy_from_state(state, path, problem)
 
 
 def quantize_policy(policy: DeterministicPolicy) -> nn.Module:

@@ -26,7 +26,7 @@ from torchrl.envs import EnvBase
 
 from gridrl.grid import Grid, load_grid
 from gridrl.powerflow import PowerFlowInputs, PowerFlowResult
-from gridrl.scenarios.dataset import STATE_FIELDS, grid_fingerprint
+from gridrl.scenarios.dataset import RESULT_FIELDS, STATE_FIELDS, grid_fingerprint, result_from_arrays
 from gridrl.scenarios.problem import ControlProblem
 from gridrl.scenarios.sampler import SnapshotSampler
 
@@ -142,14 +142,12 @@ class FrequencyControlEnv(EnvBase):
         self._last: dict[str, np.ndarray] | None = None
         self._snapshots = self._dataset_arrays(dataset)
         self._make_specs()
-        # every float entry is written into one float32 block per call, then handed out as views
-        widths = {"observation": self.observation_size()}
-        widths.update({k: getattr(g, size) for k, size in PHYSICAL_VECTOR_KEYS.items()})
-        widths.update({k: 1 for k in PHYSICAL_SCALAR_KEYS})
+        # every float entry of the spec is written into one float32 block per call, then handed out as views
         self._float_slices, start = {}, 0
-        for key, width in widths.items():
-            self._float_slices[key] = slice(start, start + width)
-            start += width
+        for key, spec in self.observation_spec.items():
+            if spec.dtype == torch.float32:
+                self._float_slices[key] = slice(start, start + spec.shape[-1])
+                start += spec.shape[-1]
         self._float_width = start
 
     # ------------------------------------------------------------------ specs
@@ -181,7 +179,7 @@ class FrequencyControlEnv(EnvBase):
         overflow = np.clip(flow - p.limit_mw, 0.0, None)
         count = (flow > p.limit_mw).sum(axis=1)
         converged = res.converged
-        solved = converged & (count == 0) & (np.abs(res.freq_dev_hz) <= p.freq_tolerance_hz)
+        solved = p.solved(res, count)
         out = {k: getattr(res, k) for k in STATE_FIELDS}
         out.update(
             monitored_flow_mw=flow, monitored_loading=flow / p.limit_mw, overflow_mw=overflow,
@@ -215,7 +213,7 @@ class FrequencyControlEnv(EnvBase):
         keys = ["gen_setpoint_mw", "load_p_mw", "load_q_mvar", "hvdc_post_mw", "branch_outage", ("benchmark", "loss_mw")]
         post = dataset.get("post", None)
         if post is not None and "bus_vm_pu" in post.keys():
-            keys += [("post", f) for f in STATE_FIELDS + ("loss_mw", "primary_response_mw", "freq_dev_hz", "converged")]
+            keys += [("post", f) for f in RESULT_FIELDS + ("converged",)]
         return {key: dataset.get(key).numpy() for key in keys}
 
     # ------------------------------------------------------------------ reset
@@ -248,9 +246,7 @@ class FrequencyControlEnv(EnvBase):
         self._index[rows] = idx
         if ("post", "bus_vm_pu") not in snap:
             return None
-        post = {f: snap["post", f][idx].astype(np.float64) for f in STATE_FIELDS + ("loss_mw", "primary_response_mw", "freq_dev_hz")}
-        post["converged"] = snap["post", "converged"][idx]
-        return PowerFlowResult(**post, n_iter=np.zeros(k, dtype=np.int64))
+        return result_from_arrays({f: snap["post", f][idx] for f in RESULT_FIELDS + ("converged",)})
 
     def _inputs(self, rows: np.ndarray | slice) -> PowerFlowInputs:
         return PowerFlowInputs(load_p_mw=self._load_p[rows] - self._shed[rows], load_q_mvar=self._load_q[rows],

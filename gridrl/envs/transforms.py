@@ -8,9 +8,25 @@ from torchrl.envs import Compose, RewardSum, TransformedEnv
 from torchrl.envs.transforms import Transform
 
 REWARD_VARIANTS = ("strict", "paper")
+C_SYS_KEYS = ("loss_mw", "production_cost")  # eq. 19: system losses or production cost
 
 
-class FrequencyControlReward(Transform):
+class _StepSignal(Transform):
+    """A per-step signal (``out_keys[0]``) computed by ``compute`` from the env's physical outputs
+    after each step; resets pass through (nothing has been done yet)."""
+
+    def compute(self, td: TensorDictBase) -> torch.Tensor:
+        raise NotImplementedError
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        next_tensordict.set(self.out_keys[0], self.compute(next_tensordict))
+        return next_tensordict
+
+    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
+        return next_tensordict
+
+
+class FrequencyControlReward(_StepSignal):
     """Eq. 22 on the state after the action.
 
     C_sys (eq. 19) is ``loss_mw`` (system losses, sum of p_from + p_to) or ``production_cost``;
@@ -31,7 +47,7 @@ class FrequencyControlReward(Transform):
                  diverged_reward: float = -10.0):
         if variant not in REWARD_VARIANTS:
             raise ValueError(f"reward variant must be one of {REWARD_VARIANTS}, got {variant!r}")
-        if c_sys not in ("loss_mw", "production_cost"):
+        if c_sys not in C_SYS_KEYS:
             raise ValueError(f"c_sys must be 'loss_mw' or 'production_cost', got {c_sys!r}")
         super().__init__(in_keys=[c_sys, "overflow_mw", "imbalance_mw", "freq_dev_hz", "converged"], out_keys=["reward"])
         self.e1, self.e2, self.e3, self.e4 = e1, e2, e3, e4
@@ -50,18 +66,11 @@ class FrequencyControlReward(Transform):
         reward = torch.where(td.get("converged"), reward, torch.full_like(reward, self.diverged_reward))
         return reward.float()
 
-    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
-        next_tensordict.set("reward", self.compute(next_tensordict))
-        return next_tensordict
-
-    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
-        return next_tensordict
-
     def transform_reward_spec(self, reward_spec: Composite) -> Composite:
         return reward_spec
 
 
-class OverflowCost(Transform):
+class OverflowCost(_StepSignal):
     """Eq. 13's per-step cost: the number of monitored elements above their limit after the action.
 
     Written under ``"cost"`` (TorchRL's Safety-Gymnasium convention) in the reward spec beside
@@ -76,13 +85,6 @@ class OverflowCost(Transform):
         count = td.get("overflow_count").float()
         penalty = self.diverged_cost if self.diverged_cost is not None else float(td.get("overflow_mw").shape[-1])
         return torch.where(td.get("converged"), count, torch.full_like(count, penalty))
-
-    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
-        next_tensordict.set("cost", self.compute(next_tensordict))
-        return next_tensordict
-
-    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
-        return next_tensordict
 
     def transform_reward_spec(self, reward_spec: Composite) -> Composite:
         reward_spec["cost"] = Unbounded(shape=reward_spec["reward"].shape, dtype=torch.float32, device=reward_spec.device)

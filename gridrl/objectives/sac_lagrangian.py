@@ -21,9 +21,10 @@ from gridrl.objectives.lagrange import (
     PIDLagrangeMultiplier,
 )
 
-__all__ = ["SACLagrangianLoss", "discounted_cost_limit"]
+__all__ = ["COST_ESTIMATES", "LAGRANGE_UPDATERS", "SACLagrangianLoss", "discounted_cost_limit"]
 
-_COST_ESTIMATES = ("critic", "episodes")
+COST_ESTIMATES = ("critic", "episodes")
+LAGRANGE_UPDATERS = ("gradient", "pid")
 
 
 def discounted_cost_limit(cost_limit: float, horizon: int, gamma: float) -> float:
@@ -229,9 +230,9 @@ class SACLagrangianLoss(SACLoss):
             raise ValueError(f"cost_horizon must be a positive integer, got {cost_horizon}.")
         if num_cost_qvalue_nets < 1:
             raise ValueError(f"num_cost_qvalue_nets must be >= 1, got {num_cost_qvalue_nets}.")
-        if cost_estimate not in _COST_ESTIMATES:
+        if cost_estimate not in COST_ESTIMATES:
             raise ValueError(
-                f"cost_estimate must be one of {_COST_ESTIMATES}, got {cost_estimate!r}."
+                f"cost_estimate must be one of {COST_ESTIMATES}, got {cost_estimate!r}."
             )
         if episode_cost_window < 1:
             raise ValueError(f"episode_cost_window must be >= 1, got {episode_cost_window}.")

@@ -8,17 +8,16 @@ from __future__ import annotations
 import csv
 import json
 import os
-import time
 from pathlib import Path
 
 import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from gridrl.deploy import EnsembleDecider, Snapshot, load_policy
+from gridrl.deploy import EnsembleDecider, Snapshot, policy_from_state, read_policy_file
 from gridrl.scenarios.dataset import grid_fingerprint, overflow_table, stored_result
 from gridrl.scenarios.problem import ControlProblem
-from gridrl.training.evaluation import evaluate_policy, hardware
+from gridrl.training.evaluation import call_times_ms, evaluate_policy, hardware
 from gridrl.training.loop import CheckpointMismatchError, eval_dataset, grid_from_cfg
 
 AGENT_FIELDS = ("label", "algo", "seed", "total_cases", "unsolved_frequency", "unsolved_flows", "success_rate",
@@ -46,14 +45,7 @@ def policy_decision_ms(policy, obs_size: int, repeats: int = 200) -> dict:
     """Wall time (ms) of one deterministic decision at batch 1: median, p99."""
     obs = torch.zeros(1, obs_size)
     with torch.no_grad():
-        for _ in range(10):
-            policy(obs)
-        times = []
-        for _ in range(repeats):
-            start = time.perf_counter()
-            policy(obs)
-            times.append(time.perf_counter() - start)
-    times = 1e3 * np.asarray(times)
+        times = call_times_ms(lambda: policy(obs), repeats, warmup=10)
     return {"median": float(np.median(times)), "p99": float(np.percentile(times, 99))}
 
 
@@ -165,9 +157,10 @@ def make_report(run_paths: list[str | Path], out_dir: str | Path, ensemble: bool
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     runs = find_runs(run_paths)
-    states = [torch.load(r / "policy.pt", map_location="cpu", weights_only=False) for r in runs]
+    files = [read_policy_file(r) for r in runs]
+    states = [state for _, state in files]
     order = sorted(range(len(runs)), key=lambda i: (str(states[i]["meta"].get("algo")), int(states[i]["meta"].get("seed", 0))))
-    runs, states = [runs[i] for i in order], [states[i] for i in order]
+    runs, files, states = [runs[i] for i in order], [files[i] for i in order], [states[i] for i in order]
     cfg: DictConfig = OmegaConf.create(states[0]["config"])
     grid = grid_from_cfg(cfg.grid)
     problem = ControlProblem(grid, freq_tolerance_hz=float(cfg.env.freq_tolerance_hz))
@@ -184,8 +177,8 @@ def make_report(run_paths: list[str | Path], out_dir: str | Path, ensemble: bool
     oracle_diff = np.where(oracle_ok, 100.0 * (bench_loss - oracle_loss) / bench_loss, np.nan)
 
     agents, per, policies = [], {}, []
-    for run, state in zip(runs, states):
-        policy, meta = load_policy(run, problem)
+    for run, (path, state) in zip(runs, files):
+        policy, meta = policy_from_state(state, path, problem)
         result_path = run / "result.json"
         trained = json.loads(result_path.read_text()) if result_path.is_file() else {}
         label = f"{meta['algo']} seed {meta['seed']}"

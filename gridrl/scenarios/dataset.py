@@ -29,6 +29,8 @@ from gridrl.scenarios.sampler import SnapshotBatch, SnapshotSampler
 DATASET_VERSION = 1
 STATE_FIELDS = ("bus_vm_pu", "bus_va_deg", "bus_p_inj_mw", "bus_q_inj_mvar", "branch_p_from_mw",
                 "branch_q_from_mvar", "branch_p_to_mw", "branch_q_to_mvar", "gen_p_mw", "gen_q_mvar")
+#: float fields of a stored solved state (plus its ``converged`` flag)
+RESULT_FIELDS = STATE_FIELDS + ("loss_mw", "primary_response_mw", "freq_dev_hz")
 
 
 @dataclass
@@ -223,10 +225,14 @@ def stored_result(snapshots: TensorDict, name: str = "post") -> PowerFlowResult 
     if sub is None or "bus_vm_pu" not in sub.keys():
         return None
     as_rows = lambda t: t.numpy().reshape((-1,) + tuple(t.shape[snapshots.batch_dims:]))  # noqa: E731
-    fields = {f: as_rows(sub[f]).astype(np.float64) for f in STATE_FIELDS + ("loss_mw", "primary_response_mw", "freq_dev_hz")}
-    n = fields["loss_mw"].shape[0]
-    return PowerFlowResult(**fields, converged=as_rows(sub["converged"]).astype(bool),
-                           n_iter=np.zeros(n, dtype=np.int64))
+    return result_from_arrays({f: as_rows(sub[f]) for f in RESULT_FIELDS + ("converged",)})
+
+
+def result_from_arrays(arrays) -> PowerFlowResult:
+    """A ``PowerFlowResult`` from stored arrays (``RESULT_FIELDS`` and ``converged``, leading dim the rows)."""
+    converged = np.asarray(arrays["converged"], dtype=bool)
+    return PowerFlowResult(**{f: np.asarray(arrays[f], dtype=np.float64) for f in RESULT_FIELDS}, converged=converged,
+                           n_iter=np.zeros(converged.shape[0], dtype=np.int64))
 
 
 def overflow_table(rows: dict[str, np.ndarray], max_count: int | None = None) -> str:

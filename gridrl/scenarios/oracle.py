@@ -205,9 +205,7 @@ class RedispatchOracle:
             if not current.converged[0]:
                 reason = "AC power flow diverged"
                 break
-            ok_flows = p.overflow_count(current)[0] == 0
-            ok_freq = p.frequency_ok(current)[0]
-            if ok_flows and ok_freq and rounds > 1:
+            if rounds > 1 and p.solved(current)[0]:
                 break
             imbalance = current.primary_response_mw[0]
             # present primary-response deviations, which vanish once the imbalance is covered
@@ -245,7 +243,7 @@ class RedispatchOracle:
                                           gen_p_mw=setpoint[None], hvdc_p_mw=inputs.hvdc_p_mw,
                                           branch_outage=inputs.branch_outage)
             current = p.solve(step_inputs)
-        feasible = bool(current.converged[0] and p.overflow_count(current)[0] == 0 and p.frequency_ok(current)[0])
+        feasible = bool(p.solved(current)[0])
         return OracleResult(feasible=feasible, gen_setpoint_mw=setpoint, shed_mw=shed,
                             loss_mw=float(current.loss_mw[0]), iterations=rounds,
                             solve_ms=1e3 * (time.perf_counter() - start), result=current,

@@ -145,6 +145,12 @@ class ControlProblem:
     def frequency_ok(self, result: PowerFlowResult) -> np.ndarray:
         return np.abs(result.freq_dev_hz) <= self.freq_tolerance_hz
 
+    def solved(self, result: PowerFlowResult, overflow_count: np.ndarray | None = None) -> np.ndarray:
+        """(B,) the success criterion: converged, no monitored element above its limit, |delta f| within
+        tolerance. ``overflow_count``: the rows' counts when already computed."""
+        count = self.overflow_count(result) if overflow_count is None else overflow_count
+        return result.converged & (count == 0) & self.frequency_ok(result)
+
     # ------------------------------------------------------------ reserves
     def up_reserve_mw(self, gen_p_mw: np.ndarray) -> np.ndarray:
         return np.clip(self.grid.gen_p_max_mw - gen_p_mw, 0.0, None)

@@ -26,6 +26,18 @@ def hardware() -> str:
     return f"{name}, {torch.get_num_threads()} torch threads, {platform.system()}"
 
 
+def call_times_ms(fn, repeats: int, warmup: int = 5) -> np.ndarray:
+    """(repeats,) wall times (ms) of ``fn()`` calls, after ``warmup`` untimed ones."""
+    for _ in range(warmup):
+        fn()
+    times = np.empty(repeats)
+    for i in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times[i] = time.perf_counter() - start
+    return 1e3 * times
+
+
 @torch.no_grad()
 def decision_time_ms(policy, observation: torch.Tensor, repeats: int = 50) -> float:
     """Median wall time (ms) of one deterministic decision for a single observation (batch 1)."""
@@ -33,14 +45,7 @@ def decision_time_ms(policy, observation: torch.Tensor, repeats: int = 50) -> fl
 
     td = TensorDict({"observation": observation[:1]}, [1])
     with set_exploration_type(ExplorationType.DETERMINISTIC):
-        for _ in range(5):
-            policy(td.clone())
-        times = []
-        for _ in range(repeats):
-            start = time.perf_counter()
-            policy(td.clone())
-            times.append(time.perf_counter() - start)
-    return 1e3 * float(np.median(times))
+        return float(np.median(call_times_ms(lambda: policy(td.clone()), repeats)))
 
 
 @torch.no_grad()

@@ -18,7 +18,8 @@ from gridrl.grid import build_grid
 from gridrl.grid.overlay import REPO_CONF
 from gridrl.scenarios.dataset import DatasetConfig, grid_fingerprint, load_dataset, make_dataset
 from gridrl.scenarios.problem import ControlProblem
-from gridrl.envs.transforms import REWARD_VARIANTS
+from gridrl.envs.transforms import C_SYS_KEYS, REWARD_VARIANTS
+from gridrl.objectives.sac_lagrangian import COST_ESTIMATES, LAGRANGE_UPDATERS
 from gridrl.training.builders import (ACTIVATIONS, TRANSITION_KEYS, PolicyAverage, make_collector, make_loss, make_replay_buffer, make_train_env,
                                      observation_statistics)
 from gridrl.training.evaluation import decision_time_ms, evaluate_policy, hardware
@@ -42,14 +43,18 @@ def save_policy(path: Path, actor, meta: dict, config: dict) -> None:
     save_checkpoint(Path(path), {"actor": actor.state_dict(), "meta": meta, "config": config})
 
 
-def load_checkpoint(path: Path, fingerprint: str, obs_size: int, n_actions: int) -> dict:
-    state = torch.load(path, map_location="cpu", weights_only=False)
-    meta = state.get("meta", {})
+def check_layout(path: Path, meta: dict, fingerprint: str, obs_size: int, n_actions: int, target: str) -> None:
+    """Refuse a checkpoint or policy whose ``meta`` was made for another grid or observation layout."""
     if meta.get("fingerprint") != fingerprint or meta.get("obs_size") != obs_size or meta.get("n_actions") != n_actions:
         raise CheckpointMismatchError(
-            f"{path}: checkpoint was made for grid {meta.get('grid')!r} (fingerprint {meta.get('fingerprint')}, "
-            f"observation size {meta.get('obs_size')}, {meta.get('n_actions')} actions); this run has fingerprint "
-            f"{fingerprint}, observation size {obs_size}, {n_actions} actions")
+            f"{path}: made for grid {meta.get('grid')!r} (fingerprint {meta.get('fingerprint')}, observation size "
+            f"{meta.get('obs_size')}, {meta.get('n_actions')} actions), not for {target} (fingerprint {fingerprint}, "
+            f"observation size {obs_size}, {n_actions} actions)")
+
+
+def load_checkpoint(path: Path, fingerprint: str, obs_size: int, n_actions: int) -> dict:
+    state = torch.load(path, map_location="cpu", weights_only=False)
+    check_layout(path, state.get("meta", {}), fingerprint, obs_size, n_actions, target="this run")
     return state
 
 
@@ -107,8 +112,8 @@ def validate_config(cfg: DictConfig) -> None:
             raise ValueError(f"config {key}={value!r}: must be a positive number")
     if float(cfg.optim.utd_ratio) <= 0:
         raise ValueError(f"config optim.utd_ratio={cfg.optim.utd_ratio!r}: must be positive")
-    choices = {"env.reward.variant": REWARD_VARIANTS, "env.reward.c_sys": ("loss_mw", "production_cost"),
-               "algo.lagrange_updater": ("gradient", "pid"), "algo.cost_estimate": ("critic", "episodes"),
+    choices = {"env.reward.variant": REWARD_VARIANTS, "env.reward.c_sys": C_SYS_KEYS,
+               "algo.lagrange_updater": LAGRANGE_UPDATERS, "algo.cost_estimate": COST_ESTIMATES,
                "algo.activation": tuple(ACTIVATIONS)}
     for key, allowed in choices.items():
         if OmegaConf.select(cfg, key) not in allowed:
