@@ -1,6 +1,6 @@
 """Snapshot-dataset throughput: ``python benchmarks/dataset_throughput.py --grids ieee39,ieee118,activsg2000 --n 512 --workers 1,2``.
 
-For every grid with an overlay in ``conf/grid``, times ``generate_snapshots`` without the oracle
+For every bundled grid (overlays in ``gridrl/conf/grid``), times ``generate_snapshots`` without the oracle
 (sampling only: pre, post and benchmark power flows) and with it, on each worker count, and projects
 the wall time of a 120,000-snapshot dataset with benchmark and oracle labels on 2 workers (the
 paper's dataset size; target for activsg2000: <= 20 minutes).
@@ -20,7 +20,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from gridrl.grid import available_grids, load_grid  # noqa: E402
-from gridrl.grid.overlay import REPO_CONF  # noqa: E402
+from gridrl.grid.overlay import bundled_overlay  # noqa: E402
 from gridrl.scenarios.dataset import DatasetConfig, generate_snapshots  # noqa: E402
 from gridrl.scenarios.oracle import RedispatchOracle  # noqa: E402
 from gridrl.scenarios.problem import ControlProblem  # noqa: E402
@@ -68,8 +68,8 @@ def main(argv: list[str] | None = None) -> int:
 
     rows = []
     for name in _csv(args.grids):
-        if not (REPO_CONF / f"{name}.yaml").is_file():
-            print(f"skip {name}: no overlay conf/grid/{name}.yaml (available: {', '.join(available_grids())})")
+        if bundled_overlay(name) is None:
+            print(f"skip {name}: no bundled overlay {name} (available: {', '.join(available_grids())})")
             continue
         grid = load_grid(name)
         setup_s = time_setup(grid)

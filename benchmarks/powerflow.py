@@ -41,7 +41,7 @@ with warnings.catch_warnings():
     import lightsim2grid
     from lightsim2grid.lightsim2grid_cpp import ScenarioSweepCPP
 
-# Fallbacks while conf/grid has no overlay for a grid: the bundled case with a minimal mapping.
+# Fallbacks while there is no bundled overlay for a grid: the bundled case with a minimal mapping.
 FALLBACK = {
     "ieee118": {"name": "ieee118", "case": "pglib_opf_case118_ieee.m",
                 "monitored": {"ties": "none", "flowgates": [{"name": "f_1_2", "branches": [[1, 2]]}]}},
@@ -55,7 +55,7 @@ def get_grid(name: str):
     if name in available_grids() or name.endswith((".m", ".yaml", ".yml")):
         return load_grid(name), "overlay"
     if name in FALLBACK:
-        return build_grid(FALLBACK[name]), f"mapping ({FALLBACK[name]['case']})"
+        return build_grid(FALLBACK[name], require_hvdc=False), f"mapping ({FALLBACK[name]['case']})"
     raise SystemExit(f"unknown grid {name!r}; overlays: {available_grids()}, fallbacks: {sorted(FALLBACK)}")
 
 
@@ -162,7 +162,7 @@ def bench_grid(name: str, repeats: int, budget_s: float) -> tuple[list[tuple], s
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--grids", default="ieee39,ieee118,activsg2000",
-                    help="comma-separated grid names (overlays in conf/grid, or ieee118/activsg2000 fallbacks)")
+                    help="comma-separated grid names (bundled overlays, or ieee118/activsg2000 fallbacks)")
     ap.add_argument("--repeats", type=int, default=200,
                     help="samples per single-row measurement (batches take repeats/20, at least 1)")
     ap.add_argument("--budget", type=float, default=2.0,

@@ -6,5 +6,4 @@ max_snapshots: null       # null: the whole test split
 torch_threads: 1          # decision times are reported for one thread, as in training
 hydra:
   run:
-    dir: .
-  output_subdir: null
+    dir: outputs/evaluate/${now:%Y-%m-%d_%H-%M-%S}   # Hydra's job log; the report goes to `out`

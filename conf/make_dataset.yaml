@@ -14,5 +14,7 @@ freq_tolerance_hz: 0.02
 out_dir: ${hydra:runtime.cwd}/data/datasets/${grid.name}_n${n_snapshots}_s${seed}
 
 hydra:
+  searchpath:             # the bundled grid overlays ship inside the package
+    - pkg://gridrl.conf
   run:
     dir: outputs/make_dataset/${grid.name}/${now:%Y-%m-%d_%H-%M-%S}

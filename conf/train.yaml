@@ -26,6 +26,8 @@ checkpoint:
   save_buffer: true
 
 hydra:
+  searchpath:             # the bundled grid overlays ship inside the package
+    - pkg://gridrl.conf
   run:
     dir: outputs/train/${grid.name}/${algo.name}/seed${seed}
   sweep:

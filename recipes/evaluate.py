@@ -8,10 +8,12 @@ import torch
 from hydra.utils import to_absolute_path
 from omegaconf import DictConfig
 
+from gridrl.errors import exit_on_input_error
 from gridrl.report import make_report
 
 
 @hydra.main(version_base=None, config_path="../conf", config_name="evaluate")
+@exit_on_input_error
 def main(cfg: DictConfig) -> None:
     torch.set_num_threads(int(cfg.torch_threads))
     runs = [to_absolute_path(str(r)) for r in (cfg.runs if not isinstance(cfg.runs, str) else [cfg.runs])]

@@ -2,20 +2,20 @@
 import json
 
 import hydra
-import numpy as np
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 
-from gridrl.grid import build_grid
-from gridrl.grid.overlay import REPO_CONF
+from gridrl.errors import exit_on_input_error
 from gridrl.scenarios.dataset import DatasetConfig, dataset_summary, make_dataset, overflow_table
+from gridrl.training.config import grid_from_cfg
 
 
 @hydra.main(version_base=None, config_path="../conf", config_name="make_dataset")
+@exit_on_input_error
 def main(cfg: DictConfig) -> None:
-    grid = build_grid(OmegaConf.to_container(cfg.grid, resolve=True), overlay_path=REPO_CONF / f"{cfg.grid.name}.yaml")
     config = DatasetConfig(n_snapshots=cfg.n_snapshots, test_size=cfg.test_size, seed=cfg.seed,
                            chunk_size=cfg.chunk_size, n_workers=cfg.n_workers, oracle=cfg.oracle,
                            store_states=cfg.store_states, freq_tolerance_hz=cfg.freq_tolerance_hz)
+    grid = grid_from_cfg(cfg.grid)
     print(grid.summary())
     train, test, meta = make_dataset(grid, config, out_dir=cfg.out_dir)
     print(f"wrote {cfg.out_dir}: {meta['n_train']} train / {meta['n_test']} test snapshots "

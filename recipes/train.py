@@ -5,17 +5,19 @@ import hydra
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
-from gridrl.training.loop import table_ii, train
+from gridrl.errors import exit_on_input_error
+from gridrl.report import table_ii
+from gridrl.training.loop import train
 
 
 @hydra.main(version_base=None, config_path="../conf", config_name="train")
+@exit_on_input_error
 def main(cfg: DictConfig) -> float:
     run_dir = Path(HydraConfig.get().runtime.output_dir)
     result = train(cfg, run_dir)
     print(f"\nEvaluation on {result['total_cases']} held-out snapshots ({result['hardware']}):")
     print(table_ii([result]))
-    print(f"mean loss difference vs benchmark (eq. 23): {result['mean_loss_diff_pct']:.3f} %; "
-          f"overflows met while training: {result['train_cost_cumulative']:.0f}; "
+    print(f"overflows met while training: {result['train_cost_cumulative']:.0f}; "
           f"{result['train_frames']} env steps in {result['train_seconds']:.0f} s")
     print(f"full report (Tables II-III, figures, oracle, validated ensemble): "
           f"python recipes/evaluate.py runs=[{run_dir}] out={run_dir}/report")

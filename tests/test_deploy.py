@@ -10,7 +10,7 @@ from gridrl.deploy import (EnsembleDecider, Snapshot, SnapshotError, determinist
 from gridrl.envs import observation_size
 from gridrl.scenarios.dataset import DatasetConfig, grid_fingerprint, make_dataset
 from gridrl.training.builders import make_actor, normalizers
-from gridrl.training.loop import CheckpointMismatchError, save_policy
+from gridrl.training.checkpoint import CheckpointMismatchError, save_policy
 
 HIDDEN = [32, 32]
 
@@ -65,6 +65,7 @@ def test_int8_policy_stays_close_and_is_validated_like_any_other(problem, test_s
     with torch.no_grad():
         gap = (quantized(obs) - policy(obs)).abs().max().item()
     assert 0.0 < gap < 0.05  # int8 weights really are used, and the actions barely move
+    assert quantized.obs_size == policy.obs_size == observation_size(grid) and quantized.n_actions == grid.n_plant
     decision = EnsembleDecider(problem, [quantized]).decide(test_split[0])
     assert decision.candidates[0]["agent"] == 0 and (decision.feasible or decision.source != "agent 0")
 
@@ -73,6 +74,8 @@ def test_policy_from_another_layout_is_refused(problem, tmp_path):
     good = _save(tmp_path, problem, 1)
     policy, meta = load_policy(good, problem)
     assert meta["seed"] == 1 and isinstance(policy, torch.nn.Module)
+    assert policy.obs_size == observation_size(problem.grid) and policy.meta == meta
+    assert policy.meta["fingerprint"] == grid_fingerprint(problem)
     bad = _save(tmp_path, problem, 2, fingerprint="0123abcd", grid="ieee118")
     with pytest.raises(CheckpointMismatchError, match="ieee118.*0123abcd"):
         load_policy(bad, problem)
@@ -91,7 +94,8 @@ def test_validated_ensemble_never_executes_an_overflow_where_the_oracle_is_feasi
         # independent re-check of what would be executed
         snap = Snapshot.from_mapping(test_split[i])
         check = problem.solve(snap.inputs(decision.gen_setpoint_mw[None], decision.shed_mw[None]))
-        executed_ok = bool(check.converged[0] and problem.overflow_count(check)[0] == 0 and problem.frequency_ok(check)[0])
+        executed_ok = bool(check.converged[0] and problem.overflow_count(check)[0] == 0 and problem.frequency_ok(check)[0]
+                           and problem.units_within_limits(decision.gen_setpoint_mw[None])[0])
         assert executed_ok == decision.feasible
         if oracle_feasible[i]:
             assert decision.feasible and decision.overflow_count == 0

@@ -55,14 +55,14 @@ def test_ieee39_sizes():
     ("case_ACTIVSg2000.m", (2000, 3206, 544), 8),
 ])
 def test_bundled_case_sizes(case, sizes, n_area):
-    g = build_grid({"name": "x", "case": case, "monitored": _monitor_first_branch(DATA / case)})
+    g = build_grid({"name": "x", "case": case, "monitored": _monitor_first_branch(DATA / case)}, require_hvdc=False)
     assert (g.n_bus, g.n_branch, g.n_gen) == sizes
     assert g.n_area == n_area
     assert g.case_path.name == case
 
 
 def test_activsg2000_ties():
-    g = build_grid({"name": "a2k", "case": "case_ACTIVSg2000.m"})
+    g = build_grid({"name": "a2k", "case": "case_ACTIVSg2000.m"}, require_hvdc=False)
     assert len(g.tie_branches) == 131 and g.n_monitored == 131
     assert all(g.bus_area[g.branch_from_bus[t]] != g.bus_area[g.branch_to_bus[t]] for t in g.tie_branches)
 

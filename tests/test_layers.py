@@ -5,7 +5,8 @@ from pathlib import Path
 import pytest
 
 PACKAGE = Path(__file__).resolve().parents[1] / "gridrl"
-LAYERS = ["grid", "powerflow", "scenarios", "envs", "objectives", "training", "deploy", "report"]
+LAYERS = ["errors", "grid", "powerflow", "scenarios", "envs", "objectives", "training", "deploy", "report"]
+MODULES = {"errors"}  # layer 0 is one module (gridrl/errors.py), the rest are folders
 
 
 def _imported_layers(path: Path) -> set[str]:
@@ -23,6 +24,7 @@ def _imported_layers(path: Path) -> set[str]:
 @pytest.mark.parametrize("layer", LAYERS)
 def test_layer_imports_only_layers_above(layer):
     allowed = set(LAYERS[: LAYERS.index(layer) + 1])
-    for path in sorted((PACKAGE / layer).rglob("*.py")):
+    paths = [PACKAGE / f"{layer}.py"] if layer in MODULES else sorted((PACKAGE / layer).rglob("*.py"))
+    for path in paths:
         bad = _imported_layers(path) - allowed
         assert not bad, f"{path.relative_to(PACKAGE.parent)} imports layer(s) {sorted(bad)} from below {layer!r}"

@@ -638,3 +638,42 @@ def test_cost_limit_can_be_rescheduled():
     assert isinstance(ssac.cost_limit, torch.Tensor)
     torch.testing.assert_close(ssac.cost_limit_discounted, 3 * before)
     torch.testing.assert_close(ssac(make_batch())["cost_limit_discounted"], 3 * before)
+
+
+def test_set_keys_none_restores_the_defaults():
+    loss = make_loss(2)
+    loss.set_keys(cost="my_cost", reward="my_reward")
+    loss.set_keys(cost=None, reward=None)
+    assert loss.tensor_keys.cost == "cost" and loss.tensor_keys.reward == "reward"
+    assert ("next", "cost") in loss.in_keys and ("next", "my_cost") not in loss.in_keys
+
+
+@pytest.mark.parametrize("updater", ["gradient", "pid"])
+def test_plain_sac_never_moves_lambda_whatever_the_updater(updater):
+    """algo=sac (safe: false) freezes lambda at 0 even where the cost is far above its limit."""
+    from omegaconf import OmegaConf
+
+    from gridrl.training.builders import make_loss as make_training_loss
+
+    algo = OmegaConf.create({"hidden": [16], "activation": "relu", "cost_limit": 0.0, "alpha": 0.1, "fixed_alpha": True,
+                             "target_entropy": "auto", "lagrange_init": 1.0, "lagrange_updater": updater,
+                             "lagrange_lr": 0.5, "cost_estimate": "critic", "value_network": False, "gamma": 0.99,
+                             "tau": 0.1, "safe": False})
+    _, loss, _ = make_training_loss(algo, OBS_DIM, ACTION_DIM, horizon=1)
+    optim = torch.optim.Adam(loss.optimizer_param_groups(), lr=0.1)
+    for step in range(20):
+        out = loss(make_batch(cost=5.0, seed=step))
+        optim.zero_grad()
+        sum(v for k, v in out.items() if k.startswith("loss_")).backward()
+        optim.step()
+        assert float(out["lagrange"]) == 0.0
+    assert float(loss.lagrange) == 0.0
+    algo.safe = True  # the same settings with the constraint on do move it
+    _, safe, _ = make_training_loss(algo, OBS_DIM, ACTION_DIM, horizon=1)
+    optim = torch.optim.Adam(safe.optimizer_param_groups(), lr=0.1)
+    for step in range(20):
+        out = safe(make_batch(cost=5.0, seed=step))
+        optim.zero_grad()
+        sum(v for k, v in out.items() if k.startswith("loss_")).backward()
+        optim.step()
+    assert float(safe.lagrange) > 1.0

@@ -18,7 +18,7 @@ from scipy.sparse.csgraph import connected_components
 
 from gridrl.grid import available_grids, build_grid, load_grid, read_matpower
 from gridrl.grid.matpower import (
-    BR_STATUS, BUS_I, F_BUS, GEN_STATUS, GS, PD, PG, QD, SHIFT, T_BUS, TAP, VA, VM,
+    BR_STATUS, BUS_I, BUS_TYPE, F_BUS, GEN_STATUS, GS, PD, PG, QD, SHIFT, T_BUS, TAP, VA, VM,
 )
 from gridrl.powerflow import PowerFlowEngine, PowerFlowInputs, PowerFlowResult
 from tests.conftest import write_case
@@ -49,7 +49,8 @@ def _one_area_grid(case: str | Path, name: str = "x"):
     c = read_matpower(case if Path(case).is_file() else DATA / case)
     f, t = int(c.branch[0, F_BUS]), int(c.branch[0, T_BUS])
     return build_grid({"name": name, "case": str(case),
-                       "monitored": {"ties": "none", "flowgates": [{"name": "f", "branches": [[f, t]]}]}})
+                       "monitored": {"ties": "none", "flowgates": [{"name": "f", "branches": [[f, t]]}]}},
+                      require_hvdc=False)
 
 
 def pypower_solve(grid, inputs: PowerFlowInputs, row: int) -> dict:
@@ -176,10 +177,10 @@ def matpower118():
 
 @pytest.fixture(scope="module")
 def activsg2000():
-    return build_grid({"name": "activsg2000", "case": "case_ACTIVSg2000.m"})
+    return build_grid({"name": "activsg2000", "case": "case_ACTIVSg2000.m"}, require_hvdc=False)
 
 
-# this file's own set-ups, then every bundled overlay (conf/grid/*.yaml) as it stands
+# this file's own set-ups, then every bundled overlay (gridrl/conf/grid/*.yaml) as it stands
 CROSS_CHECK_GRIDS = ["ieee39_two_infeeds", "pglib118", "matpower118", "activsg2000"] + [
     f"bundled:{name}" for name in available_grids()]
 
@@ -379,6 +380,23 @@ def test_bundled_ieee39_blocks_obey_the_balance(ieee39):
                                lost.sum(1) + r.loss_mw - r.loss_mw[0], atol=1e-6)
     assert np.all(r.freq_dev_hz[1:] < r.freq_dev_hz[0])
     np.testing.assert_allclose(r.freq_dev_hz, -r.primary_response_mw / engine.beta_mw_per_hz, rtol=1e-12)
+
+
+@pytest.mark.parametrize("grid_name", ["ieee39", "ieee118"])
+def test_angles_are_referenced_to_the_reference_bus(grid_name):
+    """With a distributed slack and a warm start from a solved state, the reference bus still reads its
+    case angle and every other angle is measured from it (MATPOWER's convention)."""
+    from gridrl.scenarios.problem import ControlProblem
+
+    grid = load_grid(grid_name)
+    problem = ControlProblem(grid)  # warm-starts the engine from the nominal solved state
+    ref = int(np.flatnonzero(grid.case.bus[:, BUS_TYPE] == 3)[0])
+    inputs = problem.engine.case_inputs(3)
+    inputs.hvdc_p_mw[1:] *= 0.5
+    r = problem.solve(inputs)
+    np.testing.assert_allclose(r.bus_va_deg[:, ref], grid.case.bus[ref, VA], atol=1e-9)
+    cold = PowerFlowEngine(grid).solve(inputs)  # flat start: the same state, the same angles
+    np.testing.assert_allclose(r.bus_va_deg, cold.bus_va_deg, atol=1e-6)
 
 
 def test_single_slack_reports_no_frequency_deviation(ieee39_two_infeeds):

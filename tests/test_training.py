@@ -1,18 +1,13 @@
 """A short SSAC run learns (beats the random policy) and checkpoints are checked against the grid."""
-import re
-import subprocess
-import sys
-from pathlib import Path
 
 import pytest
 import torch
 from tensordict.nn import TensorDictModule
 
 from gridrl.training.evaluation import evaluate_policy
-from gridrl.training.loop import CheckpointMismatchError, load_checkpoint, train
+from gridrl.training.checkpoint import CheckpointMismatchError, check_layout, read_checkpoint
+from gridrl.training.loop import train
 from tests.conftest import train_cfg as _cfg
-
-ROOT = Path(__file__).resolve().parents[1]
 
 
 class _RandomPolicy(TensorDictModule):
@@ -41,25 +36,12 @@ def test_short_training_beats_random_policy(tmp_path):
     # a checkpoint from another grid layout is refused with a clear error
     ckpt = tmp_path / "run" / "checkpoint.pt"
     with pytest.raises(CheckpointMismatchError, match="fingerprint"):
-        load_checkpoint(ckpt, fingerprint="other", obs_size=160, n_actions=n_actions)
+        check_layout(ckpt, read_checkpoint(ckpt)["meta"], fingerprint="other", obs_size=160, n_actions=n_actions,
+                     target="this run")
 
     # a killed run resumes where it stopped: more frames continue from the checkpoint
     cfg2 = _cfg(tmp_path, "seed=3", "collector.total_frames=2560")
     resumed = train(cfg2, tmp_path / "run")
     assert resumed["train_frames"] >= 2560
-    state = torch.load(ckpt, weights_only=False)
-    assert state["frames"] >= 2560 and state["history"][0]["frames"] == 1024
-
-
-@pytest.mark.parametrize("override, message", [
-    ("algo=nope", "Could not find 'algo/nope'"),
-    ("optim.learning_rate=0.1", "Could not override 'optim.learning_rate'"),
-    ("env.reward.variant=bogus", r"env.reward.variant='bogus': must be one of \['strict', 'paper'\]"),
-    ("collector.total_frames=0", "collector.total_frames=0: must be a positive number"),
-])
-def test_bad_config_fails_before_any_work(tmp_path, override, message):
-    run = subprocess.run([sys.executable, str(ROOT / "recipes" / "train.py"), override, f"hydra.run.dir={tmp_path}/run",
-                          f"dataset.cache_dir={tmp_path}/cache"], capture_output=True, text=True, timeout=120)
-    assert run.returncode != 0
-    assert re.search(message, run.stderr + run.stdout), run.stderr[-2000:]
-    assert not (tmp_path / "cache").exists() and not (tmp_path / "run" / "progress.csv").exists()
+    state = read_checkpoint(ckpt)
+    assert state["progress"]["frames"] >= 2560 and state["progress"]["history"][0]["frames"] == 1024

@@ -12,17 +12,63 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from gridrl.envs import apply_redispatch, observation_vector
+# check_layout and its error come through gridrl.deploy.policy, so that where they live is decided in one place
+from gridrl.deploy.policy import CheckpointMismatchError, DeterministicPolicy, check_layout, load_policy
+from gridrl.envs import apply_redispatch, observation_size, observation_vector
 from gridrl.envs.frequency_env import production_cost
 from gridrl.grid import Grid
 from gridrl.powerflow import PowerFlowInputs, PowerFlowResult
+from gridrl.scenarios.dataset import grid_fingerprint
 from gridrl.scenarios.oracle import RedispatchOracle
-from gridrl.scenarios.problem import ControlProblem
-from gridrl.deploy.policy import DeterministicPolicy, load_policy
+from gridrl.scenarios.problem import LIMIT_TOLERANCE_MW, ControlProblem
+
+ARRAY_FIELDS = ("gen_setpoint_mw", "load_p_mw", "load_q_mvar", "hvdc_mw")
 
 
 class SnapshotError(ValueError):
-    """A snapshot with a missing field, a wrong shape or a non-finite value."""
+    """A snapshot with a missing field, a wrong shape, type or value (non-finite, outside the unit
+    limits, not a branch row). The message is one line naming the field, the rows and the values."""
+
+
+def _rows_and_values(value: np.ndarray, rows: np.ndarray) -> str:
+    return f"rows {rows[:10].tolist()} (values {np.round(value[rows[:10]], 6).tolist()})"
+
+
+def _as_array(name: str, value) -> np.ndarray:
+    """A snapshot field as float64: tensors, lists, integer and float arrays convert (losslessly);
+    strings, booleans, complex numbers and objects are refused."""
+    if isinstance(value, torch.Tensor):
+        value = value.detach().cpu().numpy()
+    try:
+        array = np.asarray(value)
+    except (TypeError, ValueError) as err:  # ragged lists
+        raise SnapshotError(f"snapshot.{name} is not a numeric array ({type(value).__name__}: {err})") from None
+    if array.dtype.kind not in "iuf":
+        raise SnapshotError(f"snapshot.{name} has dtype {array.dtype} ({type(value).__name__}); it needs real "
+                            f"numbers (float or int)")
+    return array.astype(np.float64, copy=False)
+
+
+def _as_outage(value) -> int:
+    """branch_outage as an int: an integral number (2 or 2.0, a one-element array or tensor); a bool, a
+    fraction (2.7), a non-finite value or a non-number is refused instead of truncated."""
+    if isinstance(value, torch.Tensor):
+        value = value.detach().cpu().numpy()
+    array = np.asarray(value)
+    if array.size != 1:
+        raise SnapshotError(f"snapshot.branch_outage must be one branch row or -1, got {array.size} values "
+                            f"{array.reshape(-1)[:10].tolist()}")
+    item = array.reshape(-1)[0]
+    if array.dtype.kind == "b":
+        raise SnapshotError(f"snapshot.branch_outage={bool(item)!r} is a bool, not a branch row or -1")
+    if array.dtype.kind in "iu":
+        return int(item)
+    if array.dtype.kind != "f":
+        raise SnapshotError(f"snapshot.branch_outage={item!r} has dtype {array.dtype}, not an integer branch row")
+    if not np.isfinite(item) or item != np.round(item):
+        raise SnapshotError(f"snapshot.branch_outage={float(item)!r} is not an integer branch row (refusing to "
+                            f"truncate it)")
+    return int(item)
 
 
 @dataclass
@@ -31,7 +77,11 @@ class Snapshot:
 
     gen_setpoint_mw: (n_gen,) setpoints before the correction; load_p_mw, load_q_mvar: (n_load,)
     demand; hvdc_mw: (n_hvdc,) what each HVDC infeed still delivers; branch_outage: branch row out
-    of service or -1.
+    of service or -1 (any branch, monitored ones included: they trip too).
+
+    Lists, tensors and integer arrays become float64 arrays and an integral float outage (2.0) an
+    int, on construction; anything lossy or of the wrong type raises ``SnapshotError``. ``validate``
+    checks the values against a grid.
     """
 
     gen_setpoint_mw: np.ndarray
@@ -39,6 +89,14 @@ class Snapshot:
     load_q_mvar: np.ndarray
     hvdc_mw: np.ndarray
     branch_outage: int = -1
+
+    def __post_init__(self):
+        self._normalize()
+
+    def _normalize(self) -> None:
+        for name in ARRAY_FIELDS:
+            setattr(self, name, _as_array(name, getattr(self, name)))
+        self.branch_outage = _as_outage(self.branch_outage)
 
     @classmethod
     def from_mapping(cls, data: Mapping) -> "Snapshot":
@@ -52,21 +110,36 @@ class Snapshot:
         if missing:
             raise SnapshotError(f"snapshot is missing {missing} (has {sorted(map(str, data.keys()))})")
         outage = get("branch_outage")
-        arrays = {k: np.asarray(v.numpy() if isinstance(v, torch.Tensor) else v, dtype=np.float64) for k, v in values.items()}
-        return cls(**arrays, branch_outage=-1 if outage is None else int(np.asarray(outage).reshape(-1)[0]))
+        return cls(**values, branch_outage=-1 if outage is None else outage)
 
     def validate(self, grid: Grid) -> None:
+        """Refuse (``SnapshotError``) what is not an operating point of ``grid``: a wrong shape, a
+        non-finite value, an in-service unit's setpoint outside [Pmin, Pmax] (``LIMIT_TOLERANCE_MW`` of
+        round-off allowed) or an out-of-service unit's not 0, a branch_outage that is not a branch row
+        or -1. Negative demand is allowed (MATPOWER loads can be negative)."""
+        self._normalize()  # fields may have been replaced since construction
         expected = {"gen_setpoint_mw": grid.n_gen, "load_p_mw": grid.n_load, "load_q_mvar": grid.n_load,
                     "hvdc_mw": len(grid.hvdc)}
         for name, size in expected.items():
-            value = np.asarray(getattr(self, name))
+            value = getattr(self, name)
             if value.shape != (size,):
                 raise SnapshotError(f"snapshot.{name} has shape {value.shape}, grid {grid.name!r} needs ({size},)")
             bad = np.flatnonzero(~np.isfinite(value))
             if len(bad):
-                raise SnapshotError(f"snapshot.{name} is not finite at rows {bad[:10].tolist()} "
-                                    f"(values {value[bad[:3]].tolist()}); refusing to decide on it")
-        if not -1 <= int(self.branch_outage) < grid.n_branch:
+                raise SnapshotError(f"snapshot.{name} is not finite at {_rows_and_values(value, bad)}; "
+                                    f"refusing to decide on it")
+        sp, on = self.gen_setpoint_mw, grid.gen_in_service
+        p_min, p_max = grid.gen_p_min_mw, grid.gen_p_max_mw
+        outside = np.flatnonzero(on & ((sp < p_min - LIMIT_TOLERANCE_MW) | (sp > p_max + LIMIT_TOLERANCE_MW)))
+        if len(outside):
+            limits = np.c_[p_min[outside[:10]], p_max[outside[:10]]].round(6).tolist()
+            raise SnapshotError(f"snapshot.gen_setpoint_mw is outside [Pmin, Pmax] of grid {grid.name!r} at "
+                                f"{_rows_and_values(sp, outside)} (limits {limits}); refusing to decide on it")
+        off = np.flatnonzero(~on & (np.abs(sp) > LIMIT_TOLERANCE_MW))
+        if len(off):
+            raise SnapshotError(f"snapshot.gen_setpoint_mw is nonzero for out-of-service units of grid {grid.name!r} "
+                                f"at {_rows_and_values(sp, off)}; refusing to decide on it")
+        if not -1 <= self.branch_outage < grid.n_branch:
             raise SnapshotError(f"snapshot.branch_outage={self.branch_outage} is not a branch row of {grid.name!r} "
                                 f"(0..{grid.n_branch - 1}) or -1")
 
@@ -89,9 +162,14 @@ class Decision:
     source: ``"agent <i>"`` (index into the ensemble), ``"oracle"`` or ``"benchmark"``.
     action: (n_actions,) the chosen agent's action in [-1, 1], None for a fallback.
     gen_setpoint_mw: (n_gen,) setpoints to dispatch; shed_mw: (n_load,) load to shed.
-    feasible: the validated state has no overflow and |delta f| within tolerance.
-    reason: why a fallback was used ('' when an agent's action passed validation).
-    candidates: per agent, its validated freq_dev_hz, overflow_count, loss_mw, feasible.
+    feasible: the validated state converged, has no overflow, |delta f| within tolerance and every unit's
+        setpoint within [Pmin, Pmax] (``ControlProblem.solved``).
+    reason: why a fallback was used, and which agents' proposals were refused unvalidated ("agent 2
+        proposed a non-finite action (NaN at action rows [3])"); '' when an agent's action passed
+        validation and none was refused.
+    candidates: per agent, ``refused`` (its action was not finite: never validated nor executed, with
+        its ``reason``; then converged/feasible are False and freq_dev_hz, overflow_count, loss_mw None),
+        else its validated converged, freq_dev_hz, overflow_count, loss_mw, feasible.
     timings_ms: observation, policies, validation, fallback, total.
     """
 
@@ -113,7 +191,10 @@ class EnsembleDecider:
 
     Args:
         problem: the grid's ``ControlProblem`` (limits, frequency tolerance, power flow).
-        policies: deterministic policies (``load_policy``), observation -> action.
+        policies: deterministic policies (``load_policy``), observation -> action. Each is checked on
+            construction: a ``meta`` with a fingerprint (``load_policy`` sets it) must match ``problem``'s
+            grid and layout, and a zeros observation of the grid's size must give a finite
+            (1, n_actions) action; else ``CheckpointMismatchError`` names the agent and both layouts.
         fallback: ``"oracle"`` (``RedispatchOracle``, then the benchmark if the oracle fails) or ``"benchmark"``.
         objective: ``"loss_mw"`` or ``"production_cost"``: how feasible candidates are ranked.
     """
@@ -131,23 +212,65 @@ class EnsembleDecider:
         self.fallback, self.objective = fallback, objective
         self.oracle = oracle if oracle is not None or fallback != "oracle" else RedispatchOracle(problem)
         self.n_actions = self.grid.n_plant + len(self.grid.controllable_loads)
+        self._check_policies()
+
+    def _check_policies(self) -> None:
+        """Refuse, at construction, a policy made for another grid or layout (``CheckpointMismatchError``)."""
+        g, n_obs, n_act = self.grid, observation_size(self.grid), self.n_actions
+        target = f"grid {g.name!r}"
+        ours = f"observation size {n_obs}, {n_act} actions"
+        fingerprint = None
+        for i, policy in enumerate(self.policies):
+            meta = getattr(policy, "meta", None)
+            if isinstance(meta, Mapping) and meta.get("fingerprint") is not None:
+                fingerprint = grid_fingerprint(self.problem) if fingerprint is None else fingerprint
+                check_layout(f"agent {i} ({meta.get('path', 'policy in memory')})", dict(meta), fingerprint, n_obs,
+                             n_act, target=target)
+            obs_size, actions = getattr(policy, "obs_size", None), getattr(policy, "n_actions", None)
+            theirs = f"observation size {'unknown' if obs_size is None else obs_size}, " \
+                     f"{'unknown' if actions is None else actions} actions"
+            if (obs_size is not None and obs_size != n_obs) or (actions is not None and actions != n_act):
+                raise CheckpointMismatchError(f"agent {i}: policy made for {theirs}, not for {target} ({ours})")
+            try:
+                with torch.no_grad():
+                    out = torch.as_tensor(policy(torch.zeros(1, n_obs, dtype=torch.float32)))
+            except Exception as err:  # any failure on the grid's observation is a layout mismatch
+                first = (str(err).strip().splitlines() or [""])[0]
+                raise CheckpointMismatchError(f"agent {i}: policy ({theirs}) fails on a (1, {n_obs}) observation of "
+                                              f"{target} ({ours}): {type(err).__name__}: {first}") from err
+            if tuple(out.shape) != (1, n_act):
+                raise CheckpointMismatchError(f"agent {i}: policy ({theirs}) gives an action of shape {tuple(out.shape)} "
+                                              f"on a (1, {n_obs}) observation of {target}, which needs (1, {n_act}) "
+                                              f"({ours})")
+            if not bool(torch.isfinite(out).all()):
+                raise CheckpointMismatchError(f"agent {i}: policy ({theirs}) gives a non-finite action on a zeros "
+                                              f"observation of {target} ({ours})")
 
     @classmethod
     def from_runs(cls, problem: ControlProblem, paths: Sequence[str | Path], **kwargs) -> "EnsembleDecider":
         """From training run folders (or policy files); each is checked against ``problem``."""
         return cls(problem, [load_policy(p, problem)[0] for p in paths], **kwargs)
 
-    def _feasible(self, res: PowerFlowResult) -> tuple[np.ndarray, np.ndarray]:
+    def _feasible(self, res: PowerFlowResult, gen_setpoint_mw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         count = self.problem.overflow_count(res)
-        ok = self.problem.solved(res, count)
+        ok = self.problem.solved(res, gen_setpoint_mw, count)
         return ok, count
 
     def _objective(self, res: PowerFlowResult) -> np.ndarray:
         return res.loss_mw if self.objective == "loss_mw" else production_cost(self.grid, res.gen_p_mw)
 
+    @staticmethod
+    def _non_finite(i: int, action: np.ndarray) -> str:
+        parts = [f"{label} at action rows {np.flatnonzero(mask)[:10].tolist()}"
+                 for label, mask in (("NaN", np.isnan(action)), ("inf", np.isinf(action))) if mask.any()]
+        return f"agent {i} proposed a non-finite action ({'; '.join(parts)})"
+
     @torch.no_grad()
     def decide(self, snapshot: Snapshot | Mapping, post: PowerFlowResult | None = None) -> Decision:
-        """Decide for one snapshot; ``post`` (its solved state, one row) saves one power flow."""
+        """Decide for one snapshot; ``post`` (its solved state, one row) saves one power flow.
+
+        A proposal holding NaN or inf is refused (never validated, never executed, named in the
+        reason); finite proposals are clipped to [-1, 1] and validated with one AC power flow."""
         t0 = time.perf_counter()
         snap = snapshot if isinstance(snapshot, Snapshot) else Snapshot.from_mapping(snapshot)
         snap.validate(self.grid)
@@ -157,30 +280,47 @@ class EnsembleDecider:
             raise SnapshotError("the snapshot's own power flow does not converge: no state to decide from")
         obs = torch.as_tensor(observation_vector(self.problem, post), dtype=torch.float32)
         t1 = time.perf_counter()
-        actions = np.concatenate([p(obs).numpy() for p in self.policies]).astype(np.float64)
-        actions = np.clip(np.nan_to_num(actions, nan=0.0), -1.0, 1.0)
+        raw = np.concatenate([torch.as_tensor(p(obs)).cpu().numpy().reshape(1, -1) for p in self.policies])
+        raw = raw.astype(np.float64)
         t2 = time.perf_counter()
         n = len(self.policies)
-        setpoints, shed = apply_redispatch(self.problem, actions, np.repeat(snap.gen_setpoint_mw[None], n, axis=0),
-                                           np.repeat(snap.load_p_mw[None], n, axis=0), np.zeros((n, self.grid.n_load)))
-        res = self.problem.solve(snap.inputs(setpoints, shed))
-        ok, count = self._feasible(res)
-        score = self._objective(res)
+        refused = {i: self._non_finite(i, raw[i]) for i in np.flatnonzero(~np.isfinite(raw).all(axis=1)).tolist()}
+        valid = np.array([i for i in range(n) if i not in refused], dtype=np.int64)
+        actions = np.clip(raw[valid], -1.0, 1.0)
+        m = len(valid)
+        candidates: list[dict] = [{"agent": i, "refused": True, "reason": refused.get(i, ""), "feasible": False,
+                                   "converged": False, "freq_dev_hz": None, "overflow_count": None, "loss_mw": None}
+                                  for i in range(n)]  # the validated ones are filled in below
+        ok = np.zeros(0, dtype=bool)
+        if m:
+            setpoints, shed = apply_redispatch(self.problem, actions, np.repeat(snap.gen_setpoint_mw[None], m, axis=0),
+                                               np.repeat(snap.load_p_mw[None], m, axis=0), np.zeros((m, self.grid.n_load)))
+            res = self.problem.solve(snap.inputs(setpoints, shed))
+            ok, count = self._feasible(res, setpoints)
+            score = self._objective(res)
+            for j, i in enumerate(valid.tolist()):
+                candidates[i] = {"agent": i, "refused": False, "feasible": bool(ok[j]), "converged": bool(res.converged[j]),
+                                 "freq_dev_hz": float(res.freq_dev_hz[j]), "overflow_count": int(count[j]),
+                                 "loss_mw": float(res.loss_mw[j])}
         t3 = time.perf_counter()
-        candidates = [{"agent": i, "feasible": bool(ok[i]), "converged": bool(res.converged[i]),
-                       "freq_dev_hz": float(res.freq_dev_hz[i]), "overflow_count": int(count[i]),
-                       "loss_mw": float(res.loss_mw[i])} for i in range(n)]
         timings = {"observation": 1e3 * (t1 - t0), "policies": 1e3 * (t2 - t1), "validation": 1e3 * (t3 - t2)}
+        refusals = "; ".join(refused.values())
         if ok.any():
-            best = int(np.flatnonzero(ok)[np.argmin(score[ok])])
+            j = int(np.flatnonzero(ok)[np.argmin(score[ok])])
+            best = int(valid[j])
             timings["total"] = 1e3 * (time.perf_counter() - t0)
-            return Decision(f"agent {best}", actions[best].astype(np.float32), setpoints[best], shed[best], True,
-                            float(res.freq_dev_hz[best]), int(count[best]), float(res.loss_mw[best]),
+            return Decision(f"agent {best}", actions[j].astype(np.float32), setpoints[j], shed[j], True,
+                            float(res.freq_dev_hz[j]), int(count[j]), float(res.loss_mw[j]), reason=refusals,
                             candidates=candidates, timings_ms=timings)
-        reason = "no agent action passed validation: " + "; ".join(
-            f"agent {c['agent']}: " + ("diverged" if not c["converged"] else
-                                       f"{c['overflow_count']} overflow(s), delta f {c['freq_dev_hz']:+.3f} Hz")
-            for c in candidates)
+
+        def why(c: dict) -> str:
+            if c["refused"]:
+                return c["reason"]
+            if not c["converged"]:
+                return f"agent {c['agent']}: diverged"
+            return f"agent {c['agent']}: {c['overflow_count']} overflow(s), delta f {c['freq_dev_hz']:+.3f} Hz"
+
+        reason = "no agent action passed validation: " + "; ".join(why(c) for c in candidates)
         decision = self._fallback(snap, post, reason)
         decision.candidates = candidates
         timings["fallback"] = 1e3 * (time.perf_counter() - t3)
@@ -198,7 +338,7 @@ class EnsembleDecider:
             reason += f"; oracle: {out.reason}"
         setpoint = self.problem.benchmark_setpoints(snap.gen_setpoint_mw[None], post.primary_response_mw)
         res = self.problem.solve(snap.inputs(setpoint))
-        ok, count = self._feasible(res)
+        ok, count = self._feasible(res, setpoint)
         return Decision("benchmark", None, setpoint[0], np.zeros(self.grid.n_load), bool(ok[0]),
                         float(res.freq_dev_hz[0]), int(count[0]), float(res.loss_mw[0]),
                         reason=reason + ("" if ok[0] else "; benchmark leaves the case unsolved too"))

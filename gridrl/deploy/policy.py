@@ -11,9 +11,7 @@ from gridrl.envs import observation_size
 from gridrl.scenarios.dataset import grid_fingerprint
 from gridrl.scenarios.problem import ControlProblem
 from gridrl.training.builders import make_actor
-from gridrl.training.loop import CheckpointMismatchError, check_layout
-
-POLICY_FILE = "policy.pt"
+from gridrl.training.checkpoint import POLICY_FILE, CheckpointMismatchError, check_layout, read_checkpoint
 
 
 class DeterministicPolicy(nn.Module):
@@ -21,12 +19,26 @@ class DeterministicPolicy(nn.Module):
 
     The same numbers as the TorchRL ``ProbabilisticActor`` under ``ExplorationType.DETERMINISTIC``,
     without TensorDict plumbing (about 10x less overhead per call at batch 1).
+
+    Attributes:
+        n_actions: width of the action.
+        obs_size: width of the observation it was built for (given, else the first ``nn.Linear``'s
+            ``in_features``; None when neither tells).
+        meta: the policy file's meta (grid, fingerprint, obs_size, n_actions, ...) when loaded with
+            ``load_policy``, else empty; ``EnsembleDecider`` checks a fingerprint found here. Both survive
+            ``quantize_policy`` (a deep copy).
     """
 
-    def __init__(self, mlp: nn.Module, n_actions: int):
+    def __init__(self, mlp: nn.Module, n_actions: int, obs_size: int | None = None, meta: dict | None = None):
         super().__init__()
         self.mlp = mlp
         self.n_actions = int(n_actions)
+        if obs_size is None:
+            first = next((m for m in mlp.modules() if isinstance(m, nn.Linear)), None)
+            in_features = getattr(first, "in_features", 0)
+            obs_size = int(in_features) if in_features else None
+        self.obs_size = None if obs_size is None else int(obs_size)
+        self.meta = dict(meta) if meta else {}
 
     def forward(self, observation: torch.Tensor) -> torch.Tensor:
         return torch.tanh(self.mlp(observation)[..., : self.n_actions])
@@ -45,7 +57,7 @@ def read_policy_file(path: str | Path) -> tuple[Path, dict]:
         path = path / POLICY_FILE
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no trained policy here (expected the {POLICY_FILE} that recipes/train.py writes)")
-    return path, torch.load(path, map_location="cpu", weights_only=False)
+    return path, read_checkpoint(path)
 
 
 def policy_from_state(state: dict, path: Path, problem: ControlProblem | None = None) -> tuple[DeterministicPolicy, dict]:
@@ -62,7 +74,9 @@ def policy_from_state(state: dict, path: Path, problem: ControlProblem | None = 
     actor = make_actor(int(meta["obs_size"]), int(meta["n_actions"]), list(algo["hidden"]), algo.get("activation", "relu"))
     actor.load_state_dict(actor_state)
     meta["path"] = str(path)
-    return deterministic_policy(actor, int(meta["n_actions"])), meta
+    policy = deterministic_policy(actor, int(meta["n_actions"]))
+    policy.obs_size, policy.meta = int(meta["obs_size"]), dict(meta)
+    return policy, meta
 
 
 def load_policy(path: str | Path, problem: ControlProblem | None = None) -> tuple[DeterministicPolicy, dict]:

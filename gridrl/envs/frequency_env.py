@@ -24,7 +24,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from gridrl.grid import Grid, load_grid
+from gridrl.grid import Grid, GridConfigError, load_grid
 from gridrl.powerflow import PowerFlowInputs, PowerFlowResult
 from gridrl.scenarios.dataset import RESULT_FIELDS, STATE_FIELDS, grid_fingerprint, result_from_arrays
 from gridrl.scenarios.problem import ControlProblem
@@ -115,6 +115,9 @@ class FrequencyControlEnv(EnvBase):
                  seed: int | None = None, problem: ControlProblem | None = None, device: Any = "cpu"):
         super().__init__(batch_size=torch.Size(batch_size), device=device)
         self.grid = load_grid(grid) if not isinstance(grid, Grid) else grid
+        if not self.grid.hvdc:
+            raise GridConfigError(f"{self.grid.overlay_path or self.grid.case_path}: grid {self.grid.name!r} has no HVDC "
+                                  "infeed, so there is no disturbance to control: add one under 'hvdc:' in its overlay")
         self.problem = problem or ControlProblem(self.grid, n_threads=n_threads, freq_tolerance_hz=freq_tolerance_hz)
         self.max_steps = int(max_steps)
         if self.max_steps < 1:
@@ -140,6 +143,7 @@ class FrequencyControlEnv(EnvBase):
         self._benchmark_loss = np.zeros(n)
         self._index = np.full(n, -1, dtype=np.int64)
         self._last: dict[str, np.ndarray] | None = None
+        self._draw_state: dict | None = None
         self._snapshots = self._dataset_arrays(dataset)
         self._make_specs()
         # every float entry of the spec is written into one float32 block per call, then handed out as views
@@ -179,7 +183,7 @@ class FrequencyControlEnv(EnvBase):
         overflow = np.clip(flow - p.limit_mw, 0.0, None)
         count = (flow > p.limit_mw).sum(axis=1)
         converged = res.converged
-        solved = p.solved(res, count)
+        solved = p.solved(res, self._setpoint[rows], count)
         out = {k: getattr(res, k) for k in STATE_FIELDS}
         out.update(
             monitored_flow_mw=flow, monitored_loading=flow / p.limit_mw, overflow_mw=overflow,
@@ -220,6 +224,8 @@ class FrequencyControlEnv(EnvBase):
     def _draw(self, rows: np.ndarray | slice) -> PowerFlowResult | None:
         """Load snapshots into ``rows`` (indices, or ``slice(None)`` for all); returns their post-disturbance state when stored."""
         k = self.n_envs if isinstance(rows, slice) else len(rows)
+        self._draw_state = {"rng": self._rng.bit_generator.state, "cursor": self._cursor,
+                            "all_rows": isinstance(rows, slice)}
         if self.dataset is None:
             batch = self._sampler.sample(k, self._rng)
             self._setpoint[rows] = batch.gen_setpoint_mw
@@ -319,6 +325,18 @@ class FrequencyControlEnv(EnvBase):
     def _set_seed(self, seed: int | None) -> None:
         self._rng = np.random.default_rng(seed)
         self._cursor = 0
+        self._draw_state = None
+
+    def snapshot_state(self) -> dict | None:
+        """Where the snapshot stream stood before the current snapshots were drawn: ``rng`` (the
+        generator's state, plain ints), ``cursor`` (dataset position) and ``all_rows`` (the draw
+        filled every env). ``load_snapshot_state`` of it makes the next reset draw the same
+        snapshots again, so a resumed run sees what an uninterrupted one would. None before any reset."""
+        return self._draw_state
+
+    def load_snapshot_state(self, state: dict) -> None:
+        self._rng.bit_generator.state = state["rng"]
+        self._cursor = int(state["cursor"])
 
     # ------------------------------------------------------------------ helpers
     def benchmark_action(self) -> torch.Tensor:

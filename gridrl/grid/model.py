@@ -13,9 +13,11 @@ import numpy as np
 from gridrl.grid.matpower import (
     BR_STATUS,
     BUS_I,
+    BUS_TYPE,
     F_BUS,
     GEN_BUS,
     GEN_STATUS,
+    ISOLATED_BUS_TYPE,
     PD,
     PMAX,
     PMIN,
@@ -25,6 +27,65 @@ from gridrl.grid.matpower import (
     T_BUS,
     MatpowerCase,
 )
+
+
+def islanding_branch_mask(n_bus: int, from_bus, to_bus, in_service, active_bus=None) -> np.ndarray:
+    """(n_branch,) bool: the in-service branches whose outage cuts active buses off from each other
+    (adds an island holding active buses).
+
+    ``from_bus`` / ``to_bus`` are bus rows, ``active_bus`` (n_bus,) marks the buses that must stay
+    connected (default all; a grid passes its non-isolated buses). Found in one pass (Tarjan's
+    bridges, parallel circuits are no bridge) instead of one connectivity check per branch.
+    """
+    f = np.asarray(from_bus, dtype=np.int64)
+    t = np.asarray(to_bus, dtype=np.int64)
+    on = np.asarray(in_service, dtype=bool)
+    active = (np.ones(n_bus, dtype=bool) if active_bus is None else np.asarray(active_bus, dtype=bool)).tolist()
+    edges = np.flatnonzero(on & (f != t))
+    ends = np.concatenate([f[edges], t[edges]])
+    order = np.argsort(ends, kind="stable")
+    other = np.concatenate([t[edges], f[edges]])[order].tolist()
+    via = np.concatenate([edges, edges])[order].tolist()
+    start = np.searchsorted(ends[order], np.arange(n_bus + 1)).tolist()
+    disc, low, below = [-1] * n_bus, [0] * n_bus, [0] * n_bus  # below: active buses in the DFS subtree
+    mask = np.zeros(len(f), dtype=bool)
+    timer = 0
+    for root in range(n_bus):
+        if disc[root] >= 0:
+            continue
+        disc[root] = low[root] = timer
+        timer += 1
+        below[root] = int(active[root])
+        bridges: list[tuple[int, int]] = []  # (branch row, bus row on the far side)
+        stack = [[root, -1, start[root]]]
+        while stack:
+            frame = stack[-1]
+            u, parent_edge, i = frame
+            if i < start[u + 1]:
+                frame[2] += 1
+                v, e = other[i], via[i]
+                if e == parent_edge:
+                    continue
+                if disc[v] < 0:
+                    disc[v] = low[v] = timer
+                    timer += 1
+                    below[v] = int(active[v])
+                    stack.append([v, e, start[v]])
+                else:
+                    low[u] = min(low[u], disc[v])
+            else:
+                stack.pop()
+                if stack:
+                    p = stack[-1][0]
+                    low[p] = min(low[p], low[u])
+                    below[p] += below[u]
+                    if low[u] > disc[p]:
+                        bridges.append((parent_edge, u))
+        total = below[root]
+        for e, child in bridges:
+            if 0 < below[child] < total:
+                mask[e] = True
+    return mask
 
 
 @dataclass(frozen=True)
@@ -200,6 +261,42 @@ class Grid:
     def load_beta_mw_per_hz(self) -> np.ndarray:
         """(n_load,) load-damping stiffness, D * P_load / f0 (MW/Hz), at the case's demand."""
         return self.load_damping * np.abs(self.load_p_mw) / self.frequency_hz
+
+    @property
+    def bus_active(self) -> np.ndarray:
+        """(n_bus,) bool: buses that are not isolated (BUS_TYPE 4); these form one island."""
+        return self.case.bus[:, BUS_TYPE] != ISOLATED_BUS_TYPE
+
+    @property
+    def monitored_branches(self) -> np.ndarray:
+        """Sorted branch rows that belong to a monitored element."""
+        if not self.monitored:
+            return np.zeros(0, dtype=np.int64)
+        return np.unique(np.concatenate([m.branches for m in self.monitored])).astype(np.int64)
+
+    @property
+    def islanding_branches(self) -> np.ndarray:
+        """(n_branch,) bool: in-service branches whose outage would island active buses."""
+        cached = self.__dict__.get("_islanding_cache")
+        if cached is None:
+            cached = islanding_branch_mask(self.n_bus, self.branch_from_bus, self.branch_to_bus,
+                                           self.branch_in_service, self.bus_active)
+            cached.setflags(write=False)
+            object.__setattr__(self, "_islanding_cache", cached)
+        return cached
+
+    def outage_candidate_rows(self) -> np.ndarray:
+        """Branch rows a scenario may take out of service.
+
+        The overlay's ``scenario.outage_candidates`` when given (checked at load: in service, not
+        monitored, not islanding); otherwise every in-service branch that is not monitored and whose
+        outage keeps the active buses connected (possibly none).
+        """
+        if self.scenario.outage_candidates:
+            return np.asarray(self.scenario.outage_candidates, dtype=np.int64)
+        monitored = np.zeros(self.n_branch, dtype=bool)
+        monitored[self.monitored_branches] = True
+        return np.flatnonzero(self.branch_in_service & ~monitored & ~self.islanding_branches).astype(np.int64)
 
     @property
     def plant_of_gen(self) -> np.ndarray:

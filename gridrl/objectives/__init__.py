@@ -1,6 +1,7 @@
 """Loss modules for safe (constrained) RL."""
 
 from gridrl.objectives.lagrange import (
+    FixedLagrangeMultiplier,
     GradientLagrangeMultiplier,
     LagrangeMultiplier,
     PIDLagrangeMultiplier,
@@ -8,6 +9,7 @@ from gridrl.objectives.lagrange import (
 from gridrl.objectives.sac_lagrangian import discounted_cost_limit, SACLagrangianLoss
 
 __all__ = [
+    "FixedLagrangeMultiplier",
     "GradientLagrangeMultiplier",
     "LagrangeMultiplier",
     "PIDLagrangeMultiplier",

@@ -30,6 +30,7 @@ __all__ = [
     "LagrangeMultiplier",
     "GradientLagrangeMultiplier",
     "PIDLagrangeMultiplier",
+    "FixedLagrangeMultiplier",
 ]
 
 
@@ -227,3 +228,26 @@ class PIDLagrangeMultiplier(LagrangeMultiplier):
 
     def extra_repr(self) -> str:
         return f"kp={self.kp}, ki={self.ki}, kd={self.kd}, " + super().extra_repr()
+
+
+class FixedLagrangeMultiplier(LagrangeMultiplier):
+    """A multiplier that never moves (plain SAC: ``lambda = 0`` whatever the costs).
+
+    :meth:`loss` is a constant zero and :meth:`step` does nothing; the value is a buffer, so
+    checkpoints carry it like the other updaters' state.
+
+    Args:
+        value (float, optional): the constant ``lambda``. Defaults to ``0.0``.
+    """
+
+    def __init__(self, value: float = 0.0) -> None:
+        super().__init__()
+        _check_non_negative("value", value)
+        self.register_buffer("fixed_value", torch.tensor(float(value)))
+
+    @property
+    def value(self) -> Tensor:
+        return self.fixed_value.clone()
+
+    def loss(self, violation: Tensor) -> Tensor:
+        return torch.zeros((), dtype=self.fixed_value.dtype, device=self.fixed_value.device)

@@ -16,6 +16,7 @@ from torchrl.objectives.sac import compute_rsample_log_prob, SACLoss
 from torchrl.objectives.utils import _cache_values, _vmap_func, distance_loss
 
 from gridrl.objectives.lagrange import (
+    FixedLagrangeMultiplier,
     GradientLagrangeMultiplier,
     LagrangeMultiplier,
     PIDLagrangeMultiplier,
@@ -24,7 +25,7 @@ from gridrl.objectives.lagrange import (
 __all__ = ["COST_ESTIMATES", "LAGRANGE_UPDATERS", "SACLagrangianLoss", "discounted_cost_limit"]
 
 COST_ESTIMATES = ("critic", "episodes")
-LAGRANGE_UPDATERS = ("gradient", "pid")
+LAGRANGE_UPDATERS = ("gradient", "pid", "fixed")
 
 
 def discounted_cost_limit(cost_limit: float, horizon: int, gamma: float) -> float:
@@ -194,6 +195,7 @@ class SACLagrangianLoss(SACLoss):
         cost: NestedKey = "cost"
         state_action_cost_value: NestedKey = "state_action_cost_value"
 
+    default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
     _schedulable_buffers = frozenset({"cost_limit"})
 
@@ -289,8 +291,10 @@ class SACLagrangianLoss(SACLoss):
             return GradientLagrangeMultiplier(init=init, lr=lr, max_value=max_value)
         if updater == "pid":
             return PIDLagrangeMultiplier(kp=kp, ki=ki, kd=kd, init=init, max_value=max_value)
+        if updater == "fixed":
+            return FixedLagrangeMultiplier(init)
         raise ValueError(
-            f"lagrange_updater must be 'gradient', 'pid' or a LagrangeMultiplier, got {updater!r}."
+            f"lagrange_updater must be 'gradient', 'pid', 'fixed' or a LagrangeMultiplier, got {updater!r}."
         )
 
     def _copy_qvalue_network(self, qvalue_network) -> TensorDictModule:

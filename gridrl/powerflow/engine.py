@@ -60,7 +60,8 @@ class PowerFlowResult:
     """Solved state of ``B`` rows. Rows that did not converge hold zeros and ``converged=False``.
 
     Attributes (all numpy, leading dimension B, case row order):
-        bus_vm_pu, bus_va_deg: (B, n_bus) voltage magnitude (p.u.) and angle (degrees).
+        bus_vm_pu, bus_va_deg: (B, n_bus) voltage magnitude (p.u.) and angle (degrees, the reference bus at
+            its case angle).
         bus_p_inj_mw, bus_q_inj_mvar: (B, n_bus) net injection at each bus, generation - demand
             (as MATPOWER's V conj(Ybus V)): the solved branch flows out of the bus plus the shunt's
             consumption (Gs Vm^2, -Bs Vm^2), so sum(bus_p_inj_mw) = loss_mw + shunt consumption.
@@ -169,6 +170,7 @@ class PowerFlowEngine:
         v0 = np.ones(grid.n_bus, dtype=np.complex128)
         ref = np.flatnonzero(case.bus[:, BUS_TYPE] == REF_BUS_TYPE)
         v0[ref] = case.bus[ref, VM] * np.exp(1j * np.deg2rad(case.bus[ref, VA]))
+        self._ref_row, self._ref_va_deg = int(ref[0]), float(case.bus[ref[0], VA])
         self._v_flat = v0
         self.v_init = v0.copy()
         self._sweeps: dict[int, ScenarioSweepCPP] = {}
@@ -209,6 +211,13 @@ class PowerFlowEngine:
                      for s in range(0, inputs.batch_size, chunk_size)]
             return PowerFlowResult.concatenate(parts)
         return self._solve_chunk(inputs)
+
+    def reset_solvers(self) -> None:
+        """Drop the cached batched solvers. A reused lightsim2grid sweep carries state between solves
+        (results differ in the last bits with its history); from here on, solves depend only on
+        their inputs and on what is solved after this call."""
+        self._sweeps.clear()
+        self._sweep_masks.clear()
 
     def _sweep(self, batch: int) -> ScenarioSweepCPP:
         sweep = self._sweeps.get(batch)
@@ -264,6 +273,7 @@ class PowerFlowEngine:
         p_to, q_to = branch[:, :, 2], branch[:, :, 3]
         vm = np.abs(voltages)
         va = np.rad2deg(np.angle(voltages))
+        va += self._ref_va_deg - va[:, self._ref_row][:, None]  # the reference bus at its case angle, as MATPOWER
         vm2 = vm * vm
         inj = self._bus_incidence @ branch.reshape(batch, -1, 2, 2).transpose(2, 1, 0, 3).reshape(-1, batch * 2)
         inj = inj.reshape(g.n_bus, batch, 2)

@@ -14,11 +14,13 @@ import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+from gridrl.errors import InputError
 from gridrl.deploy import EnsembleDecider, Snapshot, policy_from_state, read_policy_file
 from gridrl.scenarios.dataset import grid_fingerprint, overflow_table, stored_result
 from gridrl.scenarios.problem import ControlProblem
 from gridrl.training.evaluation import call_times_ms, evaluate_policy, hardware
-from gridrl.training.loop import CheckpointMismatchError, eval_dataset, grid_from_cfg
+from gridrl.training.config import grid_from_cfg
+from gridrl.training.loop import eval_dataset
 
 AGENT_FIELDS = ("label", "algo", "seed", "total_cases", "unsolved_frequency", "unsolved_flows", "success_rate",
                 "mean_decision_ms", "mean_loss_diff_pct", "oracle_gap_share", "mean_return", "train_cost_cumulative",
@@ -164,11 +166,10 @@ def make_report(run_paths: list[str | Path], out_dir: str | Path, ensemble: bool
     cfg: DictConfig = OmegaConf.create(states[0]["config"])
     grid = grid_from_cfg(cfg.grid)
     problem = ControlProblem(grid, freq_tolerance_hz=float(cfg.env.freq_tolerance_hz))
-    test, test_meta = eval_dataset(cfg, grid)
-    if test_meta.get("fingerprint") != grid_fingerprint(problem):
-        raise CheckpointMismatchError(f"test split for {grid.name} was made for another grid layout")
+    test, _ = eval_dataset(cfg, grid, problem)
     if "oracle" not in test.keys():
-        raise ValueError("the test split has no oracle labels: generate it with dataset.oracle=true")
+        raise InputError(f"{cfg.dataset.path or 'the cached test split'}: the test split has no oracle labels; "
+                         "generate it with oracle=true (make_dataset) or dataset.oracle=true (train)")
     n = test.batch_size[0] if max_snapshots is None else min(int(max_snapshots), test.batch_size[0])
     test = test[:n]
     bench_loss = test["benchmark", "loss_mw"].numpy()
@@ -269,20 +270,27 @@ def _fmt(value, pct: bool = False, digits: int = 3) -> str:
     return f"{100 * value:.2f}" if pct else (f"{value:.{digits}f}" if isinstance(value, float) else str(value))
 
 
+def table_ii(rows: list[dict]) -> str:
+    """The paper's Table II (plus eq. 23 and the oracle share) in markdown, one line per row dict
+    (``label`` or ``algo`` + ``seed``, the counts of ``evaluate_policy``)."""
+    lines = ["| Agent | Total cases | Unsolved w.r.t. freq. | Unsolved w.r.t. flows | Success rate (%) | "
+             "Avg. decision time (ms) | Loss diff. eq. 23 (%) | Share of oracle's loss gain |",
+             "|---|---|---|---|---|---|---|---|"]
+    for row in rows:
+        label = row.get("label") or f"{row['algo']} seed {row['seed']}"
+        lines.append(f"| {label} | {row['total_cases']} | {row['unsolved_frequency']} | {row['unsolved_flows']} | "
+                     f"{_fmt(row['success_rate'], pct=True)} | {_fmt(row.get('mean_decision_ms'))} | "
+                     f"{_fmt(row.get('mean_loss_diff_pct'))} | {_fmt(row.get('oracle_gap_share'))} |")
+    return "\n".join(lines)
+
+
 def _markdown(report: dict, counts: dict) -> str:
     lines = [f"# Evaluation report: {report['grid']}", ""]
     if report["command"]:
         lines += ["Made with:", "", f"    {report['command']}", ""]
     lines += [f"{report['test_snapshots']} held-out test snapshots; success = converged, no monitored element above "
               f"its limit and |delta f| <= {report['freq_tolerance_hz']} Hz. Decision times on {report['hardware']}.", "",
-              "## Table II: testing results", "",
-              "| Agent | Total cases | Unsolved w.r.t. freq. | Unsolved w.r.t. flows | Success rate (%) | "
-              "Avg. decision time (ms) | Loss diff. eq. 23 (%) | Share of oracle's loss gain |",
-              "|---|---|---|---|---|---|---|---|"]
-    for row in report["agents"] + report["baselines"]:
-        lines.append(f"| {row['label']} | {row['total_cases']} | {row['unsolved_frequency']} | {row['unsolved_flows']} | "
-                     f"{_fmt(row['success_rate'], pct=True)} | {_fmt(row.get('mean_decision_ms'))} | "
-                     f"{_fmt(row.get('mean_loss_diff_pct'))} | {_fmt(row.get('oracle_gap_share'))} |")
+              "## Table II: testing results", "", table_ii(report["agents"] + report["baselines"])]
     ens = [b for b in report["baselines"] if "decisions_by_source" in b]
     if ens:
         e = ens[0]

@@ -20,17 +20,22 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
+from gridrl.errors import InputError
 from gridrl.grid import Grid
 from gridrl.powerflow import PowerFlowResult
 from gridrl.scenarios.oracle import RedispatchOracle
 from gridrl.scenarios.problem import ControlProblem
 from gridrl.scenarios.sampler import SnapshotBatch, SnapshotSampler
 
-DATASET_VERSION = 1
+DATASET_VERSION = 2  # 2: setpoints clipped to unit limits, oracle labels honour them, angles referenced
 STATE_FIELDS = ("bus_vm_pu", "bus_va_deg", "bus_p_inj_mw", "bus_q_inj_mvar", "branch_p_from_mw",
                 "branch_q_from_mvar", "branch_p_to_mw", "branch_q_to_mvar", "gen_p_mw", "gen_q_mvar")
 #: float fields of a stored solved state (plus its ``converged`` flag)
 RESULT_FIELDS = STATE_FIELDS + ("loss_mw", "primary_response_mw", "freq_dev_hz")
+
+
+class DatasetConfigError(InputError):
+    """A dataset config value out of range; the message names the key."""
 
 
 @dataclass
@@ -47,11 +52,22 @@ class DatasetConfig:
     freq_tolerance_hz: float = 0.02
 
     def __post_init__(self):
-        if self.n_snapshots <= 0 or not 0 <= self.test_size < self.n_snapshots:
-            raise ValueError(f"dataset: need n_snapshots > 0 and 0 <= test_size < n_snapshots, got "
-                             f"n_snapshots={self.n_snapshots}, test_size={self.test_size}")
-        if self.chunk_size <= 0 or self.n_workers <= 0:
-            raise ValueError("dataset: chunk_size and n_workers must be positive")
+        def integer(key: str, low: int) -> None:
+            value = getattr(self, key)
+            if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < low:
+                raise DatasetConfigError(f"dataset config {key}={value!r}: must be an integer >= {low}")
+
+        for key, low in (("n_snapshots", 1), ("test_size", 0), ("seed", 0), ("chunk_size", 1), ("n_workers", 1)):
+            integer(key, low)
+        if self.test_size >= self.n_snapshots:
+            raise DatasetConfigError(f"dataset config test_size={self.test_size}: must be below n_snapshots="
+                                     f"{self.n_snapshots} (the rest is the train split)")
+        tol = self.freq_tolerance_hz
+        if not isinstance(tol, (int, float)) or isinstance(tol, bool) or not np.isfinite(tol) or tol <= 0:
+            raise DatasetConfigError(f"dataset config freq_tolerance_hz={tol!r}: must be a positive number of Hz")
+        for key, allowed in (("oracle", (True, False)), ("store_states", (None, True, False))):
+            if getattr(self, key) not in allowed or not isinstance(getattr(self, key), (bool, type(None))):
+                raise DatasetConfigError(f"dataset config {key}={getattr(self, key)!r}: must be one of {list(allowed)}")
 
 
 def _as_tensor(array: np.ndarray, dtype=None) -> torch.Tensor:
@@ -124,7 +140,7 @@ def _run_chunk(args) -> TensorDict:
     # a reused lightsim2grid sweep carries state between solves (results differ in the last bits with
     # its history): start every chunk from fresh sweeps, so that a chunk does not depend on which
     # chunks its worker solved before
-    w["problem"].engine._sweeps.clear()
+    w["problem"].engine.reset_solvers()
     batch = w["sampler"].sample(size, np.random.default_rng(seed_seq))
     return batch_to_tensordict(w["problem"], batch, w["oracle"], _store_states(w["problem"].grid, w["config"]))
 
@@ -214,7 +230,7 @@ def load_dataset(path: str | Path) -> tuple[TensorDict, TensorDict, dict]:
         raise FileNotFoundError(f"{path}: not a gridrl dataset (no meta.json)")
     meta = json.loads(meta_file.read_text())
     if meta.get("version") != DATASET_VERSION:
-        raise ValueError(f"{path}: dataset version {meta.get('version')} is not {DATASET_VERSION}; regenerate it")
+        raise DatasetConfigError(f"{path}: dataset version {meta.get('version')} is not {DATASET_VERSION}; regenerate it")
     return TensorDict.load_memmap(path / "train"), TensorDict.load_memmap(path / "test"), meta
 
 

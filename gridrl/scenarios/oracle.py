@@ -101,8 +101,9 @@ def loss_sensitivities(problem: ControlProblem, result: PowerFlowResult, ybus) -
 class OracleResult:
     """Outcome of one re-dispatch.
 
-    feasible: AC state within every monitored limit and |delta f| within tolerance.
-    gen_setpoint_mw: (n_gen,) final setpoints. shed_mw: (n_load,) load shed.
+    feasible: AC state within every monitored limit, |delta f| within tolerance and every in-service
+        unit's setpoint within [Pmin, Pmax] (``ControlProblem.solved``).
+    gen_setpoint_mw: (n_gen,) final setpoints (within the unit limits whenever ``feasible``). shed_mw: (n_load,) load shed.
     loss_mw: AC losses of the final state. iterations: LP + AC rounds. solve_ms: wall time.
     result: the final AC power flow (one row). reason: why it is infeasible, '' otherwise.
     """
@@ -185,6 +186,12 @@ class RedispatchOracle:
 
         inputs: one row (its ``gen_p_mw`` are the setpoints before correction); result: its solved
         post-disturbance state (one row).
+
+        Every unit is brought into its limits: a unit above Pmax moves down by at least
+        setpoint - Pmax, one below Pmin up by at least Pmin - setpoint (lower bounds on its LP
+        variable, the forced movement added to the trust-region bound), and an out-of-limit unit takes
+        part even when its Pmax is 0. Whatever HiGHS leaves beyond a limit (its feasibility
+        tolerance, about 1e-7 MW) is clipped off.
         """
         start = time.perf_counter()
         p, g = self.problem, self.problem.grid
@@ -194,7 +201,9 @@ class RedispatchOracle:
         controllable = g.controllable_loads if controllable_loads is None else controllable_loads
         max_shed = g.max_shed_fraction * np.clip(load_p, 0.0, None)
         ptdf = self.ptdf(int(inputs.branch_outage[0]))
-        gens = self._gen_on
+        p_min, p_max = g.gen_p_min_mw, g.gen_p_max_mw
+        outside = g.gen_in_service & ((setpoint > p_max) | (setpoint < p_min))
+        gens = np.union1d(self._gen_on, np.flatnonzero(outside)) if outside.any() else self._gen_on
         gen_bus = g.gen_bus[gens]
         load_bus = g.load_bus[controllable]
         limit = p.limit_mw * (1.0 - self.margin)
@@ -205,7 +214,7 @@ class RedispatchOracle:
             if not current.converged[0]:
                 reason = "AC power flow diverged"
                 break
-            if rounds > 1 and p.solved(current)[0]:
+            if rounds > 1 and p.solved(current, setpoint[None])[0]:
                 break
             imbalance = current.primary_response_mw[0]
             # present primary-response deviations, which vanish once the imbalance is covered
@@ -223,27 +232,32 @@ class RedispatchOracle:
             s_gen, s_load = sens[:, gen_bus], sens[:, load_bus]
             a_flow = np.hstack([s_gen, -s_gen, s_load])
             base = mon_flow + sens @ const_inj
+            # movement forced by the limits: down by at least setpoint - Pmax, up by at least Pmin - setpoint
+            force_up = np.clip(p_min[gens] - setpoint[gens], 0.0, None)
+            force_down = np.clip(setpoint[gens] - p_max[gens], 0.0, None)
             a_ub = [a_flow, np.r_[np.ones(2 * n_g), np.zeros(n_l)][None]]
-            b_ub = [limit - base, [(1.0 + self.trust) * abs(imbalance) + self.trust_mw]]
+            b_ub = [limit - base, [(1.0 + self.trust) * abs(imbalance) + self.trust_mw
+                                   + force_up.sum() + force_down.sum()]]
             if two_sided.any():
                 a_ub.append(-a_flow[two_sided])
                 b_ub.append(limit[two_sided] + base[two_sided])
-            bounds = np.r_[np.clip(g.gen_p_max_mw[gens] - setpoint[gens], 0, None),
-                           np.clip(setpoint[gens] - g.gen_p_min_mw[gens], 0, None),
-                           np.clip(max_shed[controllable] - shed[controllable], 0, None)]
+            upper = np.r_[np.clip(p_max[gens] - setpoint[gens], 0, None),
+                          np.clip(setpoint[gens] - p_min[gens], 0, None),
+                          np.clip(max_shed[controllable] - shed[controllable], 0, None)]
+            lower = np.r_[force_up, force_down, np.zeros(n_l)]
             lp = linprog(c, A_ub=np.vstack(a_ub), b_ub=np.concatenate(b_ub), A_eq=a_eq, b_eq=b_eq,
-                         bounds=np.c_[np.zeros_like(bounds), bounds], method="highs")
+                         bounds=np.c_[lower, np.maximum(upper, lower)], method="highs")
             if lp.status != 0:
                 reason = f"LP {('infeasible' if lp.status == 2 else lp.message)} in round {rounds}"
                 break
             x = lp.x
-            setpoint[gens] += x[:n_g] - x[n_g:2 * n_g]
+            setpoint[gens] = np.clip(setpoint[gens] + x[:n_g] - x[n_g:2 * n_g], p_min[gens], p_max[gens])
             shed[controllable] += x[2 * n_g:]
             step_inputs = PowerFlowInputs(load_p_mw=(load_p - shed)[None], load_q_mvar=inputs.load_q_mvar,
                                           gen_p_mw=setpoint[None], hvdc_p_mw=inputs.hvdc_p_mw,
                                           branch_outage=inputs.branch_outage)
             current = p.solve(step_inputs)
-        feasible = bool(p.solved(current)[0])
+        feasible = bool(p.solved(current, setpoint[None])[0])
         return OracleResult(feasible=feasible, gen_setpoint_mw=setpoint, shed_mw=shed,
                             loss_mw=float(current.loss_mw[0]), iterations=rounds,
                             solve_ms=1e3 * (time.perf_counter() - start), result=current,

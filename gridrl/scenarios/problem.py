@@ -14,6 +14,10 @@ from gridrl.grid import Grid
 from gridrl.powerflow import PowerFlowEngine, PowerFlowInputs, PowerFlowResult
 
 
+#: MW by which a setpoint may pass a unit limit and still count as within it (float round-off only)
+LIMIT_TOLERANCE_MW = 1e-6
+
+
 class InfeasibleDispatchError(ValueError):
     """The base dispatch cannot be balanced within generator limits."""
 
@@ -145,11 +149,39 @@ class ControlProblem:
     def frequency_ok(self, result: PowerFlowResult) -> np.ndarray:
         return np.abs(result.freq_dev_hz) <= self.freq_tolerance_hz
 
-    def solved(self, result: PowerFlowResult, overflow_count: np.ndarray | None = None) -> np.ndarray:
+    def units_within_limits(self, gen_setpoint_mw: np.ndarray) -> np.ndarray:
+        """(B,) every in-service unit's setpoint within [Pmin, Pmax] (``LIMIT_TOLERANCE_MW`` of float
+        round-off allowed); out-of-service units are not looked at. gen_setpoint_mw: (B, n_gen)."""
+        g = self.grid
+        sp = np.atleast_2d(np.asarray(gen_setpoint_mw, dtype=np.float64))
+        if sp.ndim != 2 or sp.shape[1] != g.n_gen:
+            raise ValueError(f"gen_setpoint_mw has shape {np.shape(gen_setpoint_mw)}, grid {g.name!r} needs (B, {g.n_gen})")
+        inside = (sp >= g.gen_p_min_mw - LIMIT_TOLERANCE_MW) & (sp <= g.gen_p_max_mw + LIMIT_TOLERANCE_MW)
+        return (inside | ~g.gen_in_service).all(axis=1)
+
+    def solved(self, result: PowerFlowResult, gen_setpoint_mw: np.ndarray,
+               overflow_count: np.ndarray | None = None) -> np.ndarray:
         """(B,) the success criterion: converged, no monitored element above its limit, |delta f| within
-        tolerance. ``overflow_count``: the rows' counts when already computed."""
+        tolerance, and every in-service unit's dispatched setpoint within [Pmin, Pmax].
+
+        gen_setpoint_mw: (B, n_gen) the setpoints the rows were solved with (required: a state is only
+        a solution if what is dispatched is). ``overflow_count``: the rows' counts when already computed.
+
+        The unit check is on the dispatched setpoints, not on the solved outputs ``result.gen_p_mw``:
+        those differ from the setpoints by the primary response, unit i taking -beta_i * delta_f with
+        beta_i = Pmax_i / (R_i f0). At a recovered frequency (|delta f| <= ``freq_tolerance_hz``) that is
+        at most beta_i * freq_tolerance_hz per unit, i.e. Pmax_i * tol / (R_i f0) (0.67 % of Pmax at
+        R = 0.05, f0 = 60 Hz, tol = 0.02 Hz; 0.8 % at 50 Hz), so a solved row's outputs lie within
+        [Pmin_i - beta_i tol, Pmax_i + beta_i tol].
+        """
+        if gen_setpoint_mw is None:
+            raise TypeError("solved() needs the rows' dispatched gen_setpoint_mw (B, n_gen) to check unit limits")
+        sp = np.atleast_2d(np.asarray(gen_setpoint_mw, dtype=np.float64))
+        if sp.shape != (result.converged.shape[0], self.grid.n_gen):
+            raise ValueError(f"gen_setpoint_mw has shape {np.shape(gen_setpoint_mw)}, the result has "
+                             f"{result.converged.shape[0]} row(s) of {self.grid.n_gen} units")
         count = self.overflow_count(result) if overflow_count is None else overflow_count
-        return result.converged & (count == 0) & self.frequency_ok(result)
+        return result.converged & (count == 0) & self.frequency_ok(result) & self.units_within_limits(sp)
 
     # ------------------------------------------------------------ reserves
     def up_reserve_mw(self, gen_p_mw: np.ndarray) -> np.ndarray:

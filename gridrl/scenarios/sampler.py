@@ -54,28 +54,13 @@ class SnapshotBatch:
 
 
 def outage_candidates(problem: ControlProblem) -> np.ndarray:
-    """Branch rows whose outage keeps the network connected and that are not monitored.
+    """Branch rows a snapshot may take out of service (``Grid.outage_candidate_rows``).
 
-    The overlay's ``scenario.outage_candidates`` wins when given.
+    The overlay's ``scenario.outage_candidates`` when given (``load_grid`` refused any that is out of
+    service, monitored or islanding); otherwise every in-service, non-monitored branch whose outage
+    keeps the active (non-isolated) buses connected.
     """
-    grid = problem.grid
-    if grid.scenario.outage_candidates:
-        return np.asarray(grid.scenario.outage_candidates, dtype=np.int64)
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
-    monitored = {int(b) for m in grid.monitored for b in m.branches}
-    in_service = np.flatnonzero(grid.branch_in_service)
-    f, t = grid.branch_from_bus, grid.branch_to_bus
-    keep = []
-    for k in in_service:
-        if k in monitored:
-            continue
-        others = in_service[in_service != k]
-        adj = coo_matrix((np.ones(len(others)), (f[others], t[others])), shape=(grid.n_bus, grid.n_bus))
-        if connected_components(adj, directed=False)[0] == 1:
-            keep.append(k)
-    return np.asarray(keep, dtype=np.int64)
+    return problem.grid.outage_candidate_rows()
 
 
 class SnapshotSampler:
@@ -127,8 +112,11 @@ class SnapshotSampler:
         p = self.problem
         pre = p.solve(PowerFlowInputs(load_p_mw=d["load_p_mw"], load_q_mvar=d["load_q_mvar"], gen_p_mw=d["gen_p_mw"],
                                       hvdc_p_mw=d["hvdc_pre_mw"], branch_outage=d["branch_outage"]))
-        # the pre-disturbance state is balanced: its solved outputs are the setpoints
-        setpoint = np.where(pre.converged[:, None], pre.gen_p_mw, d["gen_p_mw"])
+        # the pre-disturbance state is balanced: its solved outputs are the setpoints, clipped to the unit
+        # limits (a unit at Pmax can take a little primary response above it; out-of-service units stay 0,
+        # their limits being [0, 0]) so that every snapshot starts from a dispatch the units can hold
+        g = p.grid
+        setpoint = np.clip(np.where(pre.converged[:, None], pre.gen_p_mw, d["gen_p_mw"]), g.gen_p_min_mw, g.gen_p_max_mw)
         batch = SnapshotBatch(
             load_p_mw=d["load_p_mw"], load_q_mvar=d["load_q_mvar"], gen_setpoint_mw=setpoint,
             hvdc_pre_mw=d["hvdc_pre_mw"], hvdc_post_mw=d["hvdc_post_mw"], branch_outage=d["branch_outage"],

@@ -128,13 +128,11 @@ def make_loss(algo, obs_size: int, n_actions: int, horizon: int,
         cost_qvalue_network=cost_qvalue, num_qvalue_nets=2, alpha_init=float(algo.alpha),
         fixed_alpha=bool(algo.fixed_alpha),
         target_entropy=-float(n_actions) if algo.target_entropy == "auto" else float(algo.target_entropy),
-        lagrange_init=float(algo.lagrange_init), lagrange_updater=algo.lagrange_updater,
+        lagrange_init=float(algo.lagrange_init) if algo.safe else 0.0,
+        lagrange_updater=algo.lagrange_updater if algo.safe else "fixed",  # plain SAC: lambda stays 0
         lagrange_lr=float(algo.lagrange_lr) if algo.lagrange_lr is not None else None,
         cost_estimate=algo.cost_estimate, delay_actor=False, delay_qvalue=True)
     loss.make_value_estimator(gamma=float(algo.gamma))
-    if not algo.safe:
-        for param in loss.lagrange_multiplier.parameters():
-            param.requires_grad_(False)
     updater = SoftUpdate(loss, tau=float(algo.tau))
     return actor, loss, updater
 
@@ -146,14 +144,23 @@ def make_train_env(grid, problem, env_cfg, dataset=None, seed: int = 0):
     return make_env(base, reward=dict(env_cfg.reward))
 
 
-def make_collector(env_fn, policy, collector_cfg, total_frames: int, init_random_frames: int):
-    """``Collector`` on one env process, ``MultiSyncCollector`` when ``num_workers > 1``."""
+def make_collector(env_fn, policy, collector_cfg, total_frames: int, init_random_frames: int,
+                   snapshot_state: dict | None = None):
+    """``Collector`` on one env process, ``MultiSyncCollector`` when ``num_workers > 1``.
+
+    snapshot_state: a ``FrequencyControlEnv.snapshot_state`` from a checkpoint, restored before the
+    collector's first reset so that it draws the snapshots the interrupted run was about to use
+    (single-process collector only).
+    """
     # the policy reads only "observation": no InitTracker or other policy-side transforms to register
     common = dict(frames_per_batch=int(collector_cfg.frames_per_batch), total_frames=total_frames,
                   init_random_frames=init_random_frames, device="cpu", auto_register_policy_transforms=False)
     if int(collector_cfg.num_workers) > 1:
         return MultiSyncCollector([EnvCreator(env_fn)] * int(collector_cfg.num_workers), policy, **common)
-    return Collector(env_fn(), policy, **common)
+    env = env_fn()
+    if snapshot_state is not None:
+        env.base_env.load_snapshot_state(snapshot_state)
+    return Collector(env, policy, **common)
 
 
 def make_replay_buffer(buffer_cfg, batch_size: int) -> TensorDictReplayBuffer:

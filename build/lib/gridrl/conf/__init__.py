@@ -1,0 +1,1 @@
+"""Configs shipped inside the package (Hydra search path ``pkg://gridrl.conf``): the bundled grid overlays."""

@@ -1,0 +1,124 @@
+"""Trained policies outside the training loop: loading with layout checks, a plain deterministic
+module, and export (``torch.export`` program or TorchScript)."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from gridrl.envs import observation_size
+from gridrl.scenarios.dataset import grid_fingerprint
+from gridrl.scenarios.problem import ControlProblem
+from gridrl.training.builders import make_actor
+from gridrl.training.checkpoint import POLICY_FILE, CheckpointMismatchError, check_layout, read_checkpoint
+
+
+class DeterministicPolicy(nn.Module):
+    """The actor's deterministic action, tanh(loc): (B, observation_size) float32 -> (B, n_actions) in [-1, 1].
+
+    The same numbers as the TorchRL ``ProbabilisticActor`` under ``ExplorationType.DETERMINISTIC``,
+    without TensorDict plumbing (about 10x less overhead per call at batch 1).
+
+    Attributes:
+        n_actions: width of the action.
+        obs_size: width of the observation it was built for (given, else the first ``nn.Linear``'s
+            ``in_features``; None when neither tells).
+        meta: the policy file's meta (grid, fingerprint, obs_size, n_actions, ...) when loaded with
+            ``load_policy``, else empty; ``EnsembleDecider`` checks a fingerprint found here. Both survive
+            ``quantize_policy`` (a deep copy).
+    """
+
+    def __init__(self, mlp: nn.Module, n_actions: int, obs_size: int | None = None, meta: dict | None = None):
+        super().__init__()
+        self.mlp = mlp
+        self.n_actions = int(n_actions)
+        if obs_size is None:
+            first = next((m for m in mlp.modules() if isinstance(m, nn.Linear)), None)
+            in_features = getattr(first, "in_features", 0)
+            obs_size = int(in_features) if in_features else None
+        self.obs_size = None if obs_size is None else int(obs_size)
+        self.meta = dict(meta) if meta else {}
+
+    def forward(self, observation: torch.Tensor) -> torch.Tensor:
+        return torch.tanh(self.mlp(observation)[..., : self.n_actions])
+
+
+def deterministic_policy(actor, n_actions: int) -> DeterministicPolicy:
+    """Wrap the MLP of a ``make_actor`` policy (``ProbabilisticActor`` -> ``TensorDictModule`` -> Sequential)."""
+    mlp = actor.module[0].module[0]
+    return DeterministicPolicy(mlp, n_actions).eval()
+
+
+def read_policy_file(path: str | Path) -> tuple[Path, dict]:
+    """The ``policy.pt`` that the training loop writes (a run folder or the file itself) and its content."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / POLICY_FILE
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no trained policy here (expected the {POLICY_FILE} that recipes/train.py writes)")
+    return path, read_checkpoint(path)
+
+
+def policy_from_state(state: dict, path: Path, problem: ControlProblem | None = None) -> tuple[DeterministicPolicy, dict]:
+    """The deterministic policy in a ``read_policy_file`` content; see ``load_policy``."""
+    try:
+        meta, algo = dict(state["meta"]), state["config"]["algo"]
+        actor_state = state["actor"]
+    except (KeyError, TypeError) as err:
+        raise CheckpointMismatchError(f"{path}: not a gridrl policy file (missing {err})") from None
+    if problem is not None:
+        grid = problem.grid
+        check_layout(path, meta, grid_fingerprint(problem), observation_size(grid),
+                     grid.n_plant + len(grid.controllable_loads), target=f"grid {grid.name!r}")
+    actor = make_actor(int(meta["obs_size"]), int(meta["n_actions"]), list(algo["hidden"]), algo.get("activation", "relu"))
+    actor.load_state_dict(actor_state)
+    meta["path"] = str(path)
+    policy = deterministic_policy(actor, int(meta["n_actions"]))
+    policy.obs_size, policy.meta = int(meta["obs_size"]), dict(meta)
+    return policy, meta
+
+
+def load_policy(path: str | Path, problem: ControlProblem | None = None) -> tuple[DeterministicPolicy, dict]:
+    """Load ``policy.pt`` written by the training loop (a run folder or the file itself).
+
+    With ``problem``, the checkpoint's grid fingerprint and observation layout must match it,
+    else ``CheckpointMismatchError`` names both. Returns (policy, meta) where meta has at least
+    grid, fingerprint, obs_size, n_actions, algo, seed.
+    """
+    path, state = read_policy_file(path)
+    return policy_from_state(state, path, problem)
+
+
+def quantize_policy(policy: DeterministicPolicy) -> nn.Module:
+    """An int8 copy of ``policy`` (dynamic quantisation of every ``nn.Linear``, activations quantised per call).
+
+    Batch-1 decisions on large grids are bound by reading the weights from memory; int8 weights
+    read 4x less (measured: paper network on activsg2000, p99 6.1 -> 1.3 ms on one thread). Actions
+    move by about 1e-3; ``EnsembleDecider`` validates whatever a policy proposes with an AC power
+    flow, so a quantised agent cannot execute an unvalidated action.
+    """
+    import copy
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # torch.ao's eager quantisation is deprecated in favour of torchao
+        return torch.ao.quantization.quantize_dynamic(copy.deepcopy(policy).eval(), {nn.Linear}, dtype=torch.qint8)
+
+
+def export_policy(policy: DeterministicPolicy, path: str | Path, obs_size: int, fmt: str = "export") -> Path:
+    """Write ``policy`` for serving without gridrl: ``fmt="export"`` (``torch.export``, load with
+    ``torch.export.load(path).module()``) or ``"torchscript"`` (``torch.jit.load``). Atomic."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    example = torch.zeros(2, obs_size)
+    if fmt == "export":
+        batch = torch.export.Dim("batch", min=1, max=1 << 16)
+        program = torch.export.export(policy, (example,), dynamic_shapes={"observation": {0: batch}})
+        torch.export.save(program, tmp)
+    elif fmt == "torchscript":
+        torch.jit.trace(policy, example).save(str(tmp))
+    else:
+        raise ValueError(f"export format must be 'export' or 'torchscript', got {fmt!r}")
+    tmp.replace(path)
+    return path

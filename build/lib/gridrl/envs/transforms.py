@@ -1,0 +1,100 @@
+"""Reward (eq. 19-22) and cost (eq. 13) as TensorDict transforms over the env's physical outputs."""
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.data import Composite, Unbounded
+from torchrl.envs import Compose, RewardSum, TransformedEnv
+from torchrl.envs.transforms import Transform
+
+REWARD_VARIANTS = ("strict", "paper")
+C_SYS_KEYS = ("loss_mw", "production_cost")  # eq. 19: system losses or production cost
+
+
+class _StepSignal(Transform):
+    """A per-step signal (``out_keys[0]``) computed by ``compute`` from the env's physical outputs
+    after each step; resets pass through (nothing has been done yet)."""
+
+    def compute(self, td: TensorDictBase) -> torch.Tensor:
+        raise NotImplementedError
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        next_tensordict.set(self.out_keys[0], self.compute(next_tensordict))
+        return next_tensordict
+
+    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
+        return next_tensordict
+
+
+class FrequencyControlReward(_StepSignal):
+    """Eq. 22 on the state after the action.
+
+    C_sys (eq. 19) is ``loss_mw`` (system losses, sum of p_from + p_to) or ``production_cost``;
+    D_overflow (eq. 20) = sum over monitored elements of max(flow - limit, 0)^2 (MW^2);
+    D_p (eq. 21) = |imbalance still taken up by primary response| (MW): what the re-dispatch and
+    load shedding left uncovered of the lost power, losses included.
+
+    variant "paper": R = E1 - C_sys / E2 if D_overflow == 0 else -D_overflow / E3 - D_p / E4.
+    variant "strict" (default): the positive branch also needs |delta f| <= the tolerance; otherwise
+    R = -D_overflow / E3 - D_p / E4. As printed, eq. 22 pays the full positive reward to an action
+    that clears the overflows but leaves the frequency unrecovered, so "paper" agents learn to ignore
+    D_p whenever nothing overflows; "strict" makes the reward agree with the success criterion.
+    A diverged power flow gets ``diverged_reward``.
+    """
+
+    def __init__(self, e1: float = 1.0, e2: float = 100.0, e3: float = 1.0e4, e4: float = 100.0,
+                 c_sys: str = "loss_mw", variant: str = "strict", freq_tolerance_hz: float = 0.02,
+                 diverged_reward: float = -10.0):
+        if variant not in REWARD_VARIANTS:
+            raise ValueError(f"reward variant must be one of {REWARD_VARIANTS}, got {variant!r}")
+        if c_sys not in C_SYS_KEYS:
+            raise ValueError(f"c_sys must be 'loss_mw' or 'production_cost', got {c_sys!r}")
+        super().__init__(in_keys=[c_sys, "overflow_mw", "imbalance_mw", "freq_dev_hz", "converged"], out_keys=["reward"])
+        self.e1, self.e2, self.e3, self.e4 = e1, e2, e3, e4
+        self.c_sys, self.variant = c_sys, variant
+        self.freq_tolerance_hz = freq_tolerance_hz
+        self.diverged_reward = diverged_reward
+
+    def compute(self, td: TensorDictBase) -> torch.Tensor:
+        c_sys = td.get(self.c_sys).double()
+        d_overflow = td.get("overflow_mw").double().pow(2).sum(-1, keepdim=True)
+        d_p = td.get("imbalance_mw").double().abs()
+        ok = d_overflow == 0
+        if self.variant == "strict":
+            ok = ok & (td.get("freq_dev_hz").double().abs() <= self.freq_tolerance_hz)
+        reward = torch.where(ok, self.e1 - c_sys / self.e2, -d_overflow / self.e3 - d_p / self.e4)
+        reward = torch.where(td.get("converged"), reward, torch.full_like(reward, self.diverged_reward))
+        return reward.float()
+
+    def transform_reward_spec(self, reward_spec: Composite) -> Composite:
+        return reward_spec
+
+
+class OverflowCost(_StepSignal):
+    """Eq. 13's per-step cost: the number of monitored elements above their limit after the action.
+
+    Written under ``"cost"`` (TorchRL's Safety-Gymnasium convention) in the reward spec beside
+    ``reward``, so that ``RewardSum`` sums it into ``episode_cost``. A diverged power flow costs ``diverged_cost`` (default: every monitored element).
+    """
+
+    def __init__(self, diverged_cost: float | None = None):
+        super().__init__(in_keys=["overflow_count", "converged"], out_keys=["cost"])
+        self.diverged_cost = diverged_cost
+
+    def compute(self, td: TensorDictBase) -> torch.Tensor:
+        count = td.get("overflow_count").float()
+        penalty = self.diverged_cost if self.diverged_cost is not None else float(td.get("overflow_mw").shape[-1])
+        return torch.where(td.get("converged"), count, torch.full_like(count, penalty))
+
+    def transform_reward_spec(self, reward_spec: Composite) -> Composite:
+        reward_spec["cost"] = Unbounded(shape=reward_spec["reward"].shape, dtype=torch.float32, device=reward_spec.device)
+        return reward_spec
+
+
+def make_env(base_env, reward: dict | None = None, diverged_cost: float | None = None) -> TransformedEnv:
+    """The standard stack: reward (eq. 22), cost (eq. 13), episode sums ``episode_reward``/``episode_cost``."""
+    reward = dict(reward or {})
+    reward.setdefault("freq_tolerance_hz", base_env.problem.freq_tolerance_hz)
+    return TransformedEnv(base_env, Compose(
+        FrequencyControlReward(**reward), OverflowCost(diverged_cost=diverged_cost),
+        RewardSum(in_keys=["reward", "cost"], out_keys=["episode_reward", "episode_cost"])))

@@ -1,0 +1,300 @@
+"""AC power flow with primary frequency response, on lightsim2grid.
+
+Primary response is a distributed slack: every in-service generator takes a share of the
+imbalance in proportion to its droop stiffness beta_i = Pmax_i / (R_i f0) (MW/Hz), and every
+load bus gives up demand in proportion to its damping D P_load,i / f0 (modelled as a lightsim2grid
+storage unit at the bus, at zero setpoint, that only takes part in the slack). In steady state all
+shares see the same frequency, so the imbalance ``S`` absorbed by the slack implies
+``delta_f = -S / beta`` with ``beta = sum beta_i + sum D_i``.
+
+HVDC infeeds are fixed active injections (lightsim2grid static generators), not dc lines: the
+converter's own dynamics play no part in the problem and blocking is a change of that injection.
+
+The solver is lightsim2grid's Newton-Raphson (KLU) through ``ScenarioSweepCPP``, which solves many
+rows (snapshots) in one call on ``n_threads`` OS threads; a single solve is a one-row batch.
+"""
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass, fields
+
+import numpy as np
+from scipy.sparse import csr_matrix
+
+from gridrl.grid import Grid
+from gridrl.grid.matpower import BS, BUS_TYPE, GS, REF_BUS_TYPE, SHIFT, TAP, VA, VM
+
+with warnings.catch_warnings():
+    warnings.simplefilter("ignore")
+    from lightsim2grid.lightsim2grid_cpp import ScenarioSweepCPP
+    from lightsim2grid.network import init_from_matpower
+
+
+@dataclass
+class PowerFlowInputs:
+    """Injections and topology for a batch of ``B`` power flows (rows).
+
+    Attributes:
+        load_p_mw, load_q_mvar: (B, n_load) demand at each load (``grid.load_bus`` order).
+        gen_p_mw: (B, n_gen) generator active setpoints before primary response.
+        hvdc_p_mw: (B, n_hvdc) power each HVDC infeed delivers into the AC grid.
+        branch_outage: (B,) branch row taken out of service in that row, -1 for none.
+    """
+
+    load_p_mw: np.ndarray
+    load_q_mvar: np.ndarray
+    gen_p_mw: np.ndarray
+    hvdc_p_mw: np.ndarray
+    branch_outage: np.ndarray
+
+    @property
+    def batch_size(self) -> int:
+        return self.load_p_mw.shape[0]
+
+    def rows(self, index) -> "PowerFlowInputs":
+        return PowerFlowInputs(**{f.name: getattr(self, f.name)[index] for f in fields(self)})
+
+
+@dataclass
+class PowerFlowResult:
+    """Solved state of ``B`` rows. Rows that did not converge hold zeros and ``converged=False``.
+
+    Attributes (all numpy, leading dimension B, case row order):
+        bus_vm_pu, bus_va_deg: (B, n_bus) voltage magnitude (p.u.) and angle (degrees, the reference bus at
+            its case angle).
+        bus_p_inj_mw, bus_q_inj_mvar: (B, n_bus) net injection at each bus, generation - demand
+            (as MATPOWER's V conj(Ybus V)): the solved branch flows out of the bus plus the shunt's
+            consumption (Gs Vm^2, -Bs Vm^2), so sum(bus_p_inj_mw) = loss_mw + shunt consumption.
+        branch_p_from_mw, branch_q_from_mvar, branch_p_to_mw, branch_q_to_mvar: (B, n_branch)
+            power entering each branch at its from / to end.
+        gen_p_mw, gen_q_mvar: (B, n_gen) generator output after primary response.
+        loss_mw: (B,) total branch losses, sum of p_from + p_to.
+        primary_response_mw: (B,) imbalance taken up by primary response (generation increase plus
+            load reduction by damping); positive when the grid was short of power.
+        freq_dev_hz: (B,) steady-state frequency deviation, -primary_response_mw / beta.
+        converged: (B,) bool. n_iter: (B,) Newton iterations.
+    """
+
+    bus_vm_pu: np.ndarray
+    bus_va_deg: np.ndarray
+    bus_p_inj_mw: np.ndarray
+    bus_q_inj_mvar: np.ndarray
+    branch_p_from_mw: np.ndarray
+    branch_q_from_mvar: np.ndarray
+    branch_p_to_mw: np.ndarray
+    branch_q_to_mvar: np.ndarray
+    gen_p_mw: np.ndarray
+    gen_q_mvar: np.ndarray
+    loss_mw: np.ndarray
+    primary_response_mw: np.ndarray
+    freq_dev_hz: np.ndarray
+    converged: np.ndarray
+    n_iter: np.ndarray
+
+    @property
+    def batch_size(self) -> int:
+        return self.converged.shape[0]
+
+    def rows(self, index) -> "PowerFlowResult":
+        return PowerFlowResult(**{f.name: getattr(self, f.name)[index] for f in fields(self)})
+
+    @staticmethod
+    def concatenate(parts: list["PowerFlowResult"]) -> "PowerFlowResult":
+        return PowerFlowResult(**{f.name: np.concatenate([getattr(p, f.name) for p in parts]) for f in fields(PowerFlowResult)})
+
+
+class PowerFlowEngine:
+    """Solves a ``Grid`` under given injections, with primary frequency response.
+
+    Args:
+        grid: the grid. Its case data are used as given (generator setpoints come from inputs).
+        n_threads: OS threads per batched call.
+        tol: Newton mismatch tolerance (p.u.). max_iter: Newton iteration cap.
+        primary_response: False gives a single-slack power flow on the case's reference bus
+            (used to cross-check against other engines).
+    """
+
+    def __init__(self, grid: Grid, n_threads: int = 1, tol: float = 1e-8, max_iter: int = 20,
+                 primary_response: bool = True):
+        self.grid = grid
+        self.n_threads = int(n_threads)
+        self.tol = float(tol)
+        self.max_iter = int(max_iter)
+        self.primary_response = primary_response
+        case = grid.case
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            model = init_from_matpower({"bus": case.bus, "gen": case.gen, "branch": case.branch,
+                                        "baseMVA": case.base_mva})
+        n_hvdc = len(grid.hvdc)
+        hvdc_bus = np.array([h.bus for h in grid.hvdc], dtype=np.int32)
+        zeros = np.zeros(n_hvdc)
+        model.init_sgens(zeros, zeros, zeros - 1e9, zeros + 1e9, zeros - 1e9, zeros + 1e9, hvdc_bus)
+
+        self.beta_gen_mw_per_hz = np.where(grid.gen_in_service, grid.gen_beta_mw_per_hz, 0.0)
+        self.beta_load_mw_per_hz = grid.load_beta_mw_per_hz
+        self.beta_mw_per_hz = float(self.beta_gen_mw_per_hz.sum() + self.beta_load_mw_per_hz.sum())
+        if primary_response:
+            participating = np.flatnonzero(self.beta_gen_mw_per_hz > 0)
+            if len(participating) == 0:
+                raise ValueError(f"{grid.case_path}: no in-service generator with Pmax > 0 for primary response")
+            for g in participating:
+                model.add_gen_slackbus(int(g), float(self.beta_gen_mw_per_hz[g]))
+            damped = np.flatnonzero(self.beta_load_mw_per_hz > 0)
+            model.init_storages(np.zeros(len(damped)), np.zeros(len(damped)), grid.load_bus[damped].astype(np.int32))
+            for k in range(len(damped)):
+                model.add_storage_slackbus(k, float(self.beta_load_mw_per_hz[damped[k]]))
+            self._slack_gen_weight_share = float(self.beta_gen_mw_per_hz.sum() / self.beta_mw_per_hz)
+        else:
+            self._slack_gen_weight_share = 1.0
+        self.model = model
+
+        # branch rows -> lightsim2grid lines (TAP == 0 and SHIFT == 0) then trafos, as init_from_matpower orders them
+        is_trafo = (case.branch[:, TAP] != 0) | (case.branch[:, SHIFT] != 0)
+        self._line_rows = np.flatnonzero(~is_trafo)
+        self._trafo_rows = np.flatnonzero(is_trafo)
+        self._sweep_order = np.concatenate([self._line_rows, self._trafo_rows])
+        self._branch_kind_pos = np.empty(grid.n_branch, dtype=np.int64)
+        self._branch_kind_pos[self._line_rows] = np.arange(len(self._line_rows))
+        self._branch_kind_pos[self._trafo_rows] = np.arange(len(self._trafo_rows))
+        self._is_trafo = is_trafo
+        n_br = grid.n_branch
+        # (n_bus, 2 n_branch) incidence of the from then to ends: bus injection = sum of the flows leaving it
+        ends = np.concatenate([grid.branch_from_bus, grid.branch_to_bus])
+        self._bus_incidence = csr_matrix((np.ones(2 * n_br), (ends, np.arange(2 * n_br))), shape=(grid.n_bus, 2 * n_br))
+        self._case_of_sweep_branch = np.argsort(self._sweep_order)  # case row -> position in the sweep's order
+        self._shunt_g_mw = case.bus[:, GS]
+        self._shunt_b_mvar = case.bus[:, BS]
+        self._gen_on = grid.gen_in_service
+
+        v0 = np.ones(grid.n_bus, dtype=np.complex128)
+        ref = np.flatnonzero(case.bus[:, BUS_TYPE] == REF_BUS_TYPE)
+        v0[ref] = case.bus[ref, VM] * np.exp(1j * np.deg2rad(case.bus[ref, VA]))
+        self._ref_row, self._ref_va_deg = int(ref[0]), float(case.bus[ref[0], VA])
+        self._v_flat = v0
+        self.v_init = v0.copy()
+        self._sweeps: dict[int, ScenarioSweepCPP] = {}
+        self._sweep_masks: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # contingencies last set on each sweep
+
+    # ------------------------------------------------------------------ inputs
+    def case_inputs(self, batch_size: int = 1) -> PowerFlowInputs:
+        """The case file's own injections (HVDC at full power, no outage), repeated ``batch_size`` times."""
+        g = self.grid
+        rep = lambda a: np.repeat(np.asarray(a, dtype=np.float64)[None], batch_size, axis=0)
+        return PowerFlowInputs(
+            load_p_mw=rep(g.load_p_mw), load_q_mvar=rep(g.load_q_mvar), gen_p_mw=rep(g.gen_p_case_mw),
+            hvdc_p_mw=rep([h.p_mw for h in g.hvdc]), branch_outage=np.full(batch_size, -1, dtype=np.int64))
+
+    def _validate(self, inputs: PowerFlowInputs) -> None:
+        g = self.grid
+        expected = {"load_p_mw": g.n_load, "load_q_mvar": g.n_load, "gen_p_mw": g.n_gen, "hvdc_p_mw": len(g.hvdc)}
+        batch = inputs.batch_size
+        for name, width in expected.items():
+            arr = getattr(inputs, name)
+            if arr.shape != (batch, width):
+                raise ValueError(f"PowerFlowInputs.{name} has shape {arr.shape}, expected ({batch}, {width})")
+            if not np.all(np.isfinite(arr)):
+                raise ValueError(f"PowerFlowInputs.{name} contains NaN or inf")
+        if inputs.branch_outage.shape != (batch,):
+            raise ValueError(f"PowerFlowInputs.branch_outage has shape {inputs.branch_outage.shape}, expected ({batch},)")
+        outage = inputs.branch_outage
+        if outage.dtype.kind not in "iu" or np.any((outage < -1) | (outage >= g.n_branch)):
+            raise ValueError(f"PowerFlowInputs.branch_outage must hold integer branch rows in [0, {g.n_branch}) "
+                             f"or -1 (none), got dtype {outage.dtype}, values {np.unique(outage)[:10].tolist()}")
+
+    # ------------------------------------------------------------------ solve
+    def solve(self, inputs: PowerFlowInputs, chunk_size: int = 4096) -> PowerFlowResult:
+        """Solve every row of ``inputs``; rows that diverge are flagged, never dropped."""
+        self._validate(inputs)
+        if inputs.batch_size > chunk_size:
+            parts = [self._solve_chunk(inputs.rows(slice(s, s + chunk_size)))
+                     for s in range(0, inputs.batch_size, chunk_size)]
+            return PowerFlowResult.concatenate(parts)
+        return self._solve_chunk(inputs)
+
+    def reset_solvers(self) -> None:
+        """Drop the cached batched solvers. A reused lightsim2grid sweep carries state between solves
+        (results differ in the last bits with its history); from here on, solves depend only on
+        their inputs and on what is solved after this call."""
+        self._sweeps.clear()
+        self._sweep_masks.clear()
+
+    def _sweep(self, batch: int) -> ScenarioSweepCPP:
+        sweep = self._sweeps.get(batch)
+        if sweep is None:
+            if len(self._sweeps) > 8:
+                self._sweeps.clear()
+                self._sweep_masks.clear()
+            self._sweep_masks.pop(batch, None)
+            sweep = ScenarioSweepCPP(self.model)
+            sweep.nb_thread = self.n_threads
+            sweep.compute_gen_results = True
+            self._sweeps[batch] = sweep
+        return sweep
+
+    def _solve_chunk(self, inputs: PowerFlowInputs) -> PowerFlowResult:
+        g = self.grid
+        batch = inputs.batch_size
+        sweep = self._sweep(batch)
+        c = np.ascontiguousarray
+        sweep.modify_load_p(c(inputs.load_p_mw, dtype=np.float64))
+        sweep.modify_load_q(c(inputs.load_q_mvar, dtype=np.float64))
+        sweep.modify_gen_p(c(inputs.gen_p_mw, dtype=np.float64))
+        if len(g.hvdc):
+            sweep.modify_sgen_p(c(inputs.hvdc_p_mw, dtype=np.float64))
+        outage = inputs.branch_outage
+        line_mask = np.zeros((batch, len(self._line_rows)), dtype=bool)
+        trafo_mask = np.zeros((batch, len(self._trafo_rows)), dtype=bool)
+        hit = np.flatnonzero(outage >= 0)
+        if len(hit):
+            rows = outage[hit]
+            trafo = self._is_trafo[rows]
+            line_mask[hit[~trafo], self._branch_kind_pos[rows[~trafo]]] = True
+            trafo_mask[hit[trafo], self._branch_kind_pos[rows[trafo]]] = True
+        # setting contingencies, even an all-False mask, makes the next compute about twice as slow
+        # (measured: +0.1 ms on case39, +15 ms on ACTIVSg2000, one row): only set them when they change
+        last = self._sweep_masks.get(batch)
+        if last is None or not (np.array_equal(last[0], line_mask) and np.array_equal(last[1], trafo_mask)):
+            if len(self._line_rows):
+                sweep.set_contingency_lines(line_mask)
+            if len(self._trafo_rows):
+                sweep.set_contingency_trafos(trafo_mask)
+            self._sweep_masks[batch] = (line_mask, trafo_mask)
+        sweep.compute(self.v_init, self.max_iter, self.tol)
+
+        converged = np.asarray(sweep.converged_mask(), dtype=bool)
+        n_iter = np.asarray(sweep.get_row_nb_iter(), dtype=np.int64).reshape(batch)
+        voltages = np.asarray(sweep.get_voltages())
+        branch = np.asarray(sweep.compute_branch_results())  # (B, n_line + n_trafo, 4), lines then trafos
+        gen = np.asarray(sweep.get_gen_results())  # (B, n_gen, 2)
+
+        branch = branch[:, self._case_of_sweep_branch]  # case row order
+        p_from, q_from = branch[:, :, 0], branch[:, :, 1]
+        p_to, q_to = branch[:, :, 2], branch[:, :, 3]
+        vm = np.abs(voltages)
+        va = np.rad2deg(np.angle(voltages))
+        va += self._ref_va_deg - va[:, self._ref_row][:, None]  # the reference bus at its case angle, as MATPOWER
+        vm2 = vm * vm
+        inj = self._bus_incidence @ branch.reshape(batch, -1, 2, 2).transpose(2, 1, 0, 3).reshape(-1, batch * 2)
+        inj = inj.reshape(g.n_bus, batch, 2)
+        p_inj = self._shunt_g_mw * vm2 + inj[:, :, 0].T
+        q_inj = -self._shunt_b_mvar * vm2 + inj[:, :, 1].T
+        gen_p = gen[:, :, 0] if gen.size else np.zeros((batch, g.n_gen))
+        gen_q = gen[:, :, 1] if gen.size else np.zeros((batch, g.n_gen))
+        gen_response = (gen_p - np.where(self._gen_on, inputs.gen_p_mw, 0.0)).sum(axis=1)
+        primary = gen_response / self._slack_gen_weight_share
+        freq_dev = -primary / self.beta_mw_per_hz if self.primary_response else np.zeros(batch)
+        result = PowerFlowResult(
+            bus_vm_pu=vm, bus_va_deg=va, bus_p_inj_mw=p_inj, bus_q_inj_mvar=q_inj,
+            branch_p_from_mw=p_from, branch_q_from_mvar=q_from, branch_p_to_mw=p_to, branch_q_to_mvar=q_to,
+            gen_p_mw=gen_p, gen_q_mvar=gen_q, loss_mw=(p_from + p_to).sum(axis=1),
+            primary_response_mw=primary, freq_dev_hz=freq_dev, converged=converged, n_iter=n_iter)
+        bad = ~converged | ~np.isfinite(vm).all(axis=1)
+        if bad.any():
+            result.converged = converged & ~bad
+            for f in fields(result):
+                arr = getattr(result, f.name)
+                if arr.dtype.kind == "f":
+                    arr[bad] = 0.0
+        return result
+

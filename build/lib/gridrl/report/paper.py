@@ -1,0 +1,312 @@
+"""The paper's evaluation for trained agents: Tables II and III, eq. 23, Figs. 4-6, plus the
+redispatch oracle, the validated ensemble and each agent's optimality gap.
+
+``make_report(run_dirs, out_dir)`` writes ``report.md``, ``agents.csv``, ``report.json`` (with a
+list ``agents``) and three PNG figures."""
+from __future__ import annotations
+
+import csv
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from gridrl.errors import InputError
+from gridrl.deploy import EnsembleDecider, Snapshot, policy_from_state, read_policy_file
+from gridrl.scenarios.dataset import grid_fingerprint, overflow_table, stored_result
+from gridrl.scenarios.problem import ControlProblem
+from gridrl.training.evaluation import call_times_ms, evaluate_policy, hardware
+from gridrl.training.config import grid_from_cfg
+from gridrl.training.loop import eval_dataset
+
+AGENT_FIELDS = ("label", "algo", "seed", "total_cases", "unsolved_frequency", "unsolved_flows", "success_rate",
+                "mean_decision_ms", "mean_loss_diff_pct", "oracle_gap_share", "mean_return", "train_cost_cumulative",
+                "train_frames", "train_seconds")
+
+
+def find_runs(paths: list[str | Path]) -> list[Path]:
+    """Run folders (holding ``policy.pt``) under each path: a run itself or a Hydra multirun folder."""
+    runs: list[Path] = []
+    for path in map(Path, paths):
+        if (path / "policy.pt").is_file():
+            runs.append(path)
+        elif path.is_dir():
+            found = sorted(p.parent for p in path.rglob("policy.pt"))
+            if not found:
+                raise FileNotFoundError(f"{path}: no policy.pt in it or below it (expected training run folders)")
+            runs.extend(found)
+        else:
+            raise FileNotFoundError(f"{path}: not a run folder or a multirun folder")
+    return runs
+
+
+def policy_decision_ms(policy, obs_size: int, repeats: int = 200) -> dict:
+    """Wall time (ms) of one deterministic decision at batch 1: median, p99."""
+    obs = torch.zeros(1, obs_size)
+    with torch.no_grad():
+        times = call_times_ms(lambda: policy(obs), repeats, warmup=10)
+    return {"median": float(np.median(times)), "p99": float(np.percentile(times, 99))}
+
+
+class _PlainActor(torch.nn.Module):
+    """A deterministic policy as a TensorDict module for ``evaluate_policy``."""
+
+    def __init__(self, policy):
+        super().__init__()
+        self.policy = policy
+
+    def forward(self, td):
+        td.set("action", self.policy(td.get("observation")))
+        return td
+
+
+def _gap_share(agent_loss: np.ndarray, bench_loss: np.ndarray, oracle_loss: np.ndarray, mask: np.ndarray) -> float:
+    """Agent's loss reduction against the benchmark as a share of the oracle's, over ``mask``."""
+    if not mask.any():
+        return float("nan")
+    oracle_gain = (bench_loss - oracle_loss)[mask].sum()
+    return float((bench_loss - agent_loss)[mask].sum() / oracle_gain) if oracle_gain > 0 else float("nan")
+
+
+def _training_curves(runs: list[dict]) -> dict[str, dict]:
+    """Per algo: frames and the eval_return of every seed (progress.csv), aligned on common frames."""
+    curves: dict[str, dict] = {}
+    for run in runs:
+        path = Path(run["path"]) / "progress.csv"
+        if not path.is_file():
+            continue
+        with open(path) as f:
+            rows = [r for r in csv.DictReader(f) if r.get("eval_return")]
+        frames = np.array([int(r["frames"]) for r in rows])
+        values = np.array([float(r["eval_return"]) for r in rows])
+        entry = curves.setdefault(run["algo"], {"frames": None, "returns": []})
+        entry["returns"].append((frames, values))
+    for entry in curves.values():
+        common = min(len(f) for f, _ in entry["returns"])
+        entry["frames"] = entry["returns"][0][0][:common]
+        entry["returns"] = np.stack([v[:common] for _, v in entry["returns"]])
+    return curves
+
+
+def _write_training_log(path: Path, agents: list[dict]) -> None:
+    """Every run's periodic evaluations (progress.csv) in one file, tagged with algo and seed."""
+    fields = ("algo", "seed", "frames", "eval_success_rate", "eval_return", "eval_unsolved_frequency",
+              "eval_unsolved_flows", "train_cost_cumulative", "lagrange", "seconds")
+    with open(path, "w", newline="") as out:
+        writer = csv.DictWriter(out, fieldnames=fields, extrasaction="ignore")
+        writer.writeheader()
+        for agent in agents:
+            progress = Path(agent["path"]) / "progress.csv"
+            if progress.is_file():
+                with open(progress) as f:
+                    for row in csv.DictReader(f):
+                        writer.writerow({**row, "algo": agent["algo"], "seed": agent["seed"]})
+
+
+def _figures(out_dir: Path, agents: list[dict], curves: dict, per: dict, oracle_diff: np.ndarray) -> list[str]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = []
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    for algo, entry in curves.items():
+        mean, std = entry["returns"].mean(0), entry["returns"].std(0)
+        ax.plot(entry["frames"], mean, label=f"{algo} (mean of {entry['returns'].shape[0]} seeds)")
+        ax.fill_between(entry["frames"], mean - 3 * std, mean + 3 * std, alpha=0.25)
+    ax.set_xlabel("env steps"), ax.set_ylabel("evaluation return"), ax.set_title("Fig. 4: return during training (mean, 3 sigma)")
+    ax.axhline(0.0, color="k", lw=0.5), ax.legend(fontsize=8)
+    fig.tight_layout(), fig.savefig(out_dir / "fig4_training_return.png", dpi=120), plt.close(fig)
+    names.append("fig4_training_return.png")
+
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    colors = plt.cm.tab20(np.linspace(0, 1, max(len(agents), 1)))
+    for agent, color in zip(agents, colors):
+        ret = per[agent["label"]]["episode_reward"]
+        ax.plot(np.cumsum(ret) / np.arange(1, len(ret) + 1), label=agent["label"], color=color)
+    ax.set_xlabel("test snapshot"), ax.set_ylabel("average return so far"), ax.set_title("Fig. 5: return during testing")
+    ax.legend(fontsize=7)
+    fig.tight_layout(), fig.savefig(out_dir / "fig5_testing_return.png", dpi=120), plt.close(fig)
+    names.append("fig5_testing_return.png")
+
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    series = {a["label"]: per[a["label"]]["loss_diff_pct"] for a in agents}
+    series["oracle"] = oracle_diff
+    lo = min(np.nanmin(v) for v in series.values())
+    hi = max(np.nanmax(v) for v in series.values())
+    bins = np.linspace(lo, hi, 40)
+    colors = plt.cm.tab20(np.linspace(0, 1, max(len(series) - 1, 1)))
+    for i, (label, values) in enumerate(series.items()):
+        style = {"color": "k", "lw": 2.0} if label == "oracle" else {"color": colors[i]}
+        ax.hist(values[np.isfinite(values)], bins=bins, histtype="step", label=label, **style)
+    ax.set_xlabel("loss difference vs benchmark, eq. 23 (%)"), ax.set_ylabel("test snapshots")
+    ax.set_title("Fig. 6: difference in system loss"), ax.legend(fontsize=7)
+    fig.tight_layout(), fig.savefig(out_dir / "fig6_loss_difference.png", dpi=120), plt.close(fig)
+    names.append("fig6_loss_difference.png")
+    return names
+
+
+def make_report(run_paths: list[str | Path], out_dir: str | Path, ensemble: bool = True,
+                max_snapshots: int | None = None, command: str = "") -> dict:
+    """Evaluate every run under ``run_paths`` on its test split and write the report into ``out_dir``.
+
+    All runs must share one grid and one test split (the first run's config defines it).
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    runs = find_runs(run_paths)
+    files = [read_policy_file(r) for r in runs]
+    states = [state for _, state in files]
+    order = sorted(range(len(runs)), key=lambda i: (str(states[i]["meta"].get("algo")), int(states[i]["meta"].get("seed", 0))))
+    runs, files, states = [runs[i] for i in order], [files[i] for i in order], [states[i] for i in order]
+    cfg: DictConfig = OmegaConf.create(states[0]["config"])
+    grid = grid_from_cfg(cfg.grid)
+    problem = ControlProblem(grid, freq_tolerance_hz=float(cfg.env.freq_tolerance_hz))
+    test, _ = eval_dataset(cfg, grid, problem)
+    if "oracle" not in test.keys():
+        raise InputError(f"{cfg.dataset.path or 'the cached test split'}: the test split has no oracle labels; "
+                         "generate it with oracle=true (make_dataset) or dataset.oracle=true (train)")
+    n = test.batch_size[0] if max_snapshots is None else min(int(max_snapshots), test.batch_size[0])
+    test = test[:n]
+    bench_loss = test["benchmark", "loss_mw"].numpy()
+    oracle_ok = test["oracle", "feasible"].numpy()
+    oracle_loss = test["oracle", "loss_mw"].numpy()
+    oracle_diff = np.where(oracle_ok, 100.0 * (bench_loss - oracle_loss) / bench_loss, np.nan)
+
+    agents, per, policies = [], {}, []
+    for run, (path, state) in zip(runs, files):
+        policy, meta = policy_from_state(state, path, problem)
+        result_path = run / "result.json"
+        trained = json.loads(result_path.read_text()) if result_path.is_file() else {}
+        label = f"{meta['algo']} seed {meta['seed']}"
+        ev = evaluate_policy(_PlainActor(policy), grid, problem, test, cfg.env)
+        snap = ev.pop("per_snapshot")
+        per[label] = snap
+        timing = policy_decision_ms(policy, int(meta["obs_size"]))
+        both = snap["solved"] & oracle_ok
+        agents.append({
+            "label": label, "algo": meta["algo"], "seed": int(meta["seed"]), "path": str(run),
+            "total_cases": ev["total_cases"], "unsolved_frequency": ev["unsolved_frequency"],
+            "unsolved_flows": ev["unsolved_flows"], "success_rate": ev["success_rate"],
+            "mean_decision_ms": timing["median"], "p99_decision_ms": timing["p99"],
+            "mean_loss_diff_pct": ev["mean_loss_diff_pct"], "mean_return": ev["mean_return"],
+            "oracle_gap_share": _gap_share(snap["loss_mw"], bench_loss, oracle_loss, both),
+            "train_cost_cumulative": trained.get("train_cost_cumulative"), "train_frames": trained.get("train_frames"),
+            "train_seconds": trained.get("train_seconds")})
+        if meta["algo"] != "sac":
+            policies.append(policy)
+
+    bench_counts = test["benchmark", "overflow_count"].numpy()
+    bench_freq_ok = np.abs(test["benchmark", "freq_dev_hz"].numpy()) <= problem.freq_tolerance_hz
+    baselines = [{
+        "label": "benchmark (proportional to reserves)", "total_cases": n,
+        "unsolved_frequency": int((~bench_freq_ok).sum()), "unsolved_flows": int((bench_counts > 0).sum()),
+        "success_rate": float((bench_freq_ok & (bench_counts == 0)).mean()), "mean_loss_diff_pct": 0.0,
+    }, {
+        "label": "oracle (LP + AC re-dispatch)", "total_cases": n,
+        "unsolved_frequency": int((np.abs(test["oracle", "freq_dev_hz"].numpy()) > problem.freq_tolerance_hz).sum()),
+        "unsolved_flows": int((test["oracle", "overflow_count"].numpy() > 0).sum()),
+        "success_rate": float(oracle_ok.mean()), "mean_decision_ms": float(test["oracle", "solve_ms"].numpy().mean()),
+        "mean_loss_diff_pct": float(np.nanmean(oracle_diff)), "oracle_gap_share": 1.0,
+    }]
+    counts = {"Benchmark": bench_counts}
+    counts.update({a["label"]: per[a["label"]]["overflow_count"] for a in agents})
+    counts["Oracle"] = test["oracle", "overflow_count"].numpy()
+
+    ensemble_row = None
+    if ensemble and policies:
+        ensemble_row = _ensemble(problem, policies, test, bench_loss, oracle_loss, oracle_ok)
+        counts["Validated ensemble"] = ensemble_row.pop("overflow_counts")
+        baselines.append(ensemble_row)
+
+    curves = _training_curves(agents)
+    figures = _figures(out_dir, agents, curves, per, oracle_diff)
+    _write_training_log(out_dir / "training_curves.csv", agents)
+    for agent in agents:
+        agent["path"] = os.path.relpath(agent["path"]) if Path(agent["path"]).resolve().is_relative_to(Path.cwd()) else agent["path"]
+    report = {"grid": grid.name, "test_snapshots": n, "freq_tolerance_hz": problem.freq_tolerance_hz,
+              "hardware": hardware(), "command": command, "agents": agents, "baselines": baselines,
+              "figures": figures}
+    (out_dir / "report.json").write_text(json.dumps(report, indent=2, default=float))
+    with open(out_dir / "agents.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=AGENT_FIELDS, extrasaction="ignore")
+        writer.writeheader()
+        writer.writerows(agents + baselines)
+    (out_dir / "report.md").write_text(_markdown(report, counts))
+    return report
+
+
+def _ensemble(problem, policies, test, bench_loss, oracle_loss, oracle_ok) -> dict:
+    decider = EnsembleDecider(problem, policies, fallback="oracle")
+    n = test.batch_size[0]
+    solved, counts, freq_ok, loss, totals, sources = [], [], [], [], [], {}
+    for i in range(n):
+        row = test[i]
+        post = stored_result(row, "post")
+        d = decider.decide(Snapshot.from_mapping(row), post=post)
+        solved.append(d.feasible), counts.append(d.overflow_count), loss.append(d.loss_mw)
+        freq_ok.append(abs(d.freq_dev_hz) <= problem.freq_tolerance_hz)
+        kind = d.source.split()[0]
+        sources[kind] = sources.get(kind, 0) + 1
+        totals.append(d.timings_ms["total"])
+    solved, counts, loss, freq_ok = map(np.asarray, (solved, counts, loss, freq_ok))
+    unsafe = int(((counts > 0) & oracle_ok).sum())
+    return {"label": f"validated ensemble of {len(policies)} (oracle fallback)", "total_cases": n,
+            "unsolved_frequency": int((~freq_ok).sum()), "unsolved_flows": int((counts > 0).sum()),
+            "success_rate": float(solved.mean()), "mean_decision_ms": float(np.mean(totals)),
+            "p99_decision_ms": float(np.percentile(totals, 99)),
+            "mean_loss_diff_pct": float(np.mean(100.0 * (bench_loss - loss) / bench_loss)),
+            "oracle_gap_share": _gap_share(loss, bench_loss, oracle_loss, solved & oracle_ok),
+            "decisions_by_source": sources, "overflow_where_oracle_feasible": unsafe, "overflow_counts": counts}
+
+
+def _fmt(value, pct: bool = False, digits: int = 3) -> str:
+    if value is None or (isinstance(value, float) and not np.isfinite(value)):
+        return "-"
+    return f"{100 * value:.2f}" if pct else (f"{value:.{digits}f}" if isinstance(value, float) else str(value))
+
+
+def table_ii(rows: list[dict]) -> str:
+    """The paper's Table II (plus eq. 23 and the oracle share) in markdown, one line per row dict
+    (``label`` or ``algo`` + ``seed``, the counts of ``evaluate_policy``)."""
+    lines = ["| Agent | Total cases | Unsolved w.r.t. freq. | Unsolved w.r.t. flows | Success rate (%) | "
+             "Avg. decision time (ms) | Loss diff. eq. 23 (%) | Share of oracle's loss gain |",
+             "|---|---|---|---|---|---|---|---|"]
+    for row in rows:
+        label = row.get("label") or f"{row['algo']} seed {row['seed']}"
+        lines.append(f"| {label} | {row['total_cases']} | {row['unsolved_frequency']} | {row['unsolved_flows']} | "
+                     f"{_fmt(row['success_rate'], pct=True)} | {_fmt(row.get('mean_decision_ms'))} | "
+                     f"{_fmt(row.get('mean_loss_diff_pct'))} | {_fmt(row.get('oracle_gap_share'))} |")
+    return "\n".join(lines)
+
+
+def _markdown(report: dict, counts: dict) -> str:
+    lines = [f"# Evaluation report: {report['grid']}", ""]
+    if report["command"]:
+        lines += ["Made with:", "", f"    {report['command']}", ""]
+    lines += [f"{report['test_snapshots']} held-out test snapshots; success = converged, no monitored element above "
+              f"its limit and |delta f| <= {report['freq_tolerance_hz']} Hz. Decision times on {report['hardware']}.", "",
+              "## Table II: testing results", "", table_ii(report["agents"] + report["baselines"])]
+    ens = [b for b in report["baselines"] if "decisions_by_source" in b]
+    if ens:
+        e = ens[0]
+        lines += ["", f"Validated ensemble: decisions by source {e['decisions_by_source']}; executed actions leaving an "
+                      f"overflow on a snapshot the oracle solves: {e['overflow_where_oracle_feasible']}."]
+    lines += ["", "## Table III: snapshots by number of overflows", "", overflow_table(counts), ""]
+    train = [a for a in report["agents"] if a.get("train_cost_cumulative") is not None]
+    if train:
+        lines += ["## Training", "", "| Agent | env steps | seconds | overflows met while training (cumulative cost) |",
+                  "|---|---|---|---|"]
+        lines += [f"| {a['label']} | {a['train_frames']} | {a['train_seconds']:.0f} | {a['train_cost_cumulative']:.0f} |"
+                  for a in train]
+        by_algo: dict[str, list[float]] = {}
+        for a in train:
+            by_algo.setdefault(a["algo"], []).append(float(a["train_cost_cumulative"]))
+        lines += ["", "Mean cumulative training cost over seeds: " + "; ".join(
+            f"{algo} {np.mean(v):.0f} (min {np.min(v):.0f}, max {np.max(v):.0f}, {len(v)} seeds)" for algo, v in by_algo.items()), ""]
+    lines += ["## Figures", ""] + [f"![{name}]({name})" for name in report["figures"]] + [""]
+    return "\n".join(lines)

@@ -1,0 +1,167 @@
+"""``make_*`` builders that the Hydra recipes wire together (networks, loss, env, collector, buffer)."""
+from __future__ import annotations
+
+import copy
+
+import torch
+from tensordict.nn import NormalParamExtractor, TensorDictModule
+from torch import nn
+from torchrl.collectors import Collector, MultiSyncCollector
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.envs import EnvCreator
+from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
+from torchrl.objectives import SoftUpdate
+
+from gridrl.envs import FrequencyControlEnv, make_env
+from gridrl.objectives import SACLagrangianLoss
+
+ACTIVATIONS = {"relu": nn.ReLU, "tanh": nn.Tanh, "elu": nn.ELU}
+
+#: keys a transition needs for learning; the physical quantities stay out of the replay buffer
+TRANSITION_KEYS = ("observation", "action", ("next", "observation"), ("next", "reward"), ("next", "cost"),
+                   ("next", "done"), ("next", "terminated"))
+
+
+class NormalizedMLP(nn.Module):
+    """An MLP whose first input (the observation) is standardised with fixed statistics.
+
+    The statistics are buffers, so they travel with the state dict into checkpoints, exported
+    policies and ``gridrl.deploy``. Later inputs (the action of a Q network) pass unchanged.
+    """
+
+    def __init__(self, mlp: nn.Module, obs_size: int):
+        super().__init__()
+        self.mlp = mlp
+        self.register_buffer("obs_mean", torch.zeros(obs_size))
+        self.register_buffer("obs_std", torch.ones(obs_size))
+
+    def set_statistics(self, mean: torch.Tensor, std: torch.Tensor) -> None:
+        self.obs_mean.copy_(mean)
+        self.obs_std.copy_(std)
+
+    def forward(self, observation: torch.Tensor, *others: torch.Tensor) -> torch.Tensor:
+        return self.mlp((observation - self.obs_mean) / self.obs_std, *others)
+
+
+def observation_statistics(observations: torch.Tensor, min_std: float = 1e-3) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-feature mean and std of (N, obs_size) observations; std floored at ``min_std`` so that
+    features constant over the sample (slack-bus voltage, fixed flows) are not blown up."""
+    observations = observations.double()
+    return observations.mean(0).float(), observations.std(0).clamp_min(min_std).float()
+
+
+def normalizers(module: nn.Module) -> list[NormalizedMLP]:
+    return [m for m in module.modules() if isinstance(m, NormalizedMLP)]
+
+
+class PolicyAverage:
+    """Exponential moving average (Polyak averaging) of an actor's parameters.
+
+    ``decay`` per gradient update (0.998: a window of about 500 updates). The averaged actor is the
+    one evaluated and saved: late in training the live actor keeps chasing the critic's noise and
+    its deterministic action jitters by a few percent of the reserves from one evaluation to the
+    next, which decides success when the frequency band is narrow; the average does not.
+    """
+
+    def __init__(self, actor: nn.Module, decay: float):
+        if not 0.0 <= decay < 1.0:
+            raise ValueError(f"policy average decay must be in [0, 1), got {decay}")
+        self.decay = float(decay)
+        self.actor = copy.deepcopy(actor)
+        self._live = list(actor.parameters())
+        self._average = list(self.actor.parameters())
+        for param in self._average:
+            param.requires_grad_(False)
+
+    @torch.no_grad()
+    def update(self) -> None:
+        torch._foreach_lerp_(self._average, self._live, 1.0 - self.decay)
+
+
+def make_actor(obs_size: int, n_actions: int, hidden: list[int], activation: str = "relu") -> ProbabilisticActor:
+    """Tanh-Gaussian policy on ``observation``; actions in [-1, 1]^n_actions."""
+    net = nn.Sequential(
+        NormalizedMLP(MLP(in_features=obs_size, out_features=2 * n_actions, num_cells=list(hidden),
+                          activation_class=ACTIVATIONS[activation]), obs_size),
+        NormalParamExtractor(scale_mapping="biased_softplus_1.0", scale_lb=1e-4))
+    module = TensorDictModule(net, in_keys=["observation"], out_keys=["loc", "scale"])
+    return ProbabilisticActor(module, in_keys=["loc", "scale"], spec=None, distribution_class=TanhNormal,
+                              distribution_kwargs={"low": -1.0, "high": 1.0}, return_log_prob=False,
+                              default_interaction_type="random")
+
+
+def make_qvalue(obs_size: int, n_actions: int, hidden: list[int], activation: str = "relu",
+                out_key: str = "state_action_value") -> ValueOperator:
+    net = MLP(in_features=obs_size + n_actions, out_features=1, num_cells=list(hidden),
+              activation_class=ACTIVATIONS[activation])
+    return ValueOperator(NormalizedMLP(net, obs_size), in_keys=["observation", "action"], out_keys=[out_key])
+
+
+def make_value(obs_size: int, hidden: list[int], activation: str = "relu") -> ValueOperator:
+    net = MLP(in_features=obs_size, out_features=1, num_cells=list(hidden), activation_class=ACTIVATIONS[activation])
+    return ValueOperator(NormalizedMLP(net, obs_size), in_keys=["observation"], out_keys=["state_value"])
+
+
+def make_loss(algo, obs_size: int, n_actions: int, horizon: int,
+              obs_stats: tuple[torch.Tensor, torch.Tensor] | None = None):
+    """Actor, ``SACLagrangianLoss`` (lambda frozen at 0 for plain SAC) and its ``SoftUpdate``.
+
+    obs_stats: (mean, std) that every network standardises its observation with (set before the
+    loss copies the networks into its functional parameters, targets included).
+    """
+    hidden, act = list(algo.hidden), algo.activation
+    actor = make_actor(obs_size, n_actions, hidden, act)
+    qvalue = make_qvalue(obs_size, n_actions, hidden, act)
+    cost_qvalue = make_qvalue(obs_size, n_actions, hidden, act, out_key="state_action_cost_value")
+    value = make_value(obs_size, hidden, act) if algo.value_network else None
+    if obs_stats is not None:
+        for net in (actor, qvalue, cost_qvalue, value):
+            for norm in normalizers(net) if net is not None else ():
+                norm.set_statistics(*obs_stats)
+    with torch.no_grad():  # materialise lazy shapes
+        from tensordict import TensorDict
+
+        probe = TensorDict({"observation": torch.zeros(1, obs_size)}, [1])
+        actor(probe)
+    loss = SACLagrangianLoss(
+        actor, qvalue, value, cost_limit=float(algo.cost_limit), cost_horizon=int(horizon),
+        cost_qvalue_network=cost_qvalue, num_qvalue_nets=2, alpha_init=float(algo.alpha),
+        fixed_alpha=bool(algo.fixed_alpha),
+        target_entropy=-float(n_actions) if algo.target_entropy == "auto" else float(algo.target_entropy),
+        lagrange_init=float(algo.lagrange_init) if algo.safe else 0.0,
+        lagrange_updater=algo.lagrange_updater if algo.safe else "fixed",  # plain SAC: lambda stays 0
+        lagrange_lr=float(algo.lagrange_lr) if algo.lagrange_lr is not None else None,
+        cost_estimate=algo.cost_estimate, delay_actor=False, delay_qvalue=True)
+    loss.make_value_estimator(gamma=float(algo.gamma))
+    updater = SoftUpdate(loss, tau=float(algo.tau))
+    return actor, loss, updater
+
+
+def make_train_env(grid, problem, env_cfg, dataset=None, seed: int = 0):
+    base = FrequencyControlEnv(grid, dataset=dataset, batch_size=(int(env_cfg.batch_size),),
+                               max_steps=int(env_cfg.max_steps), freq_tolerance_hz=float(env_cfg.freq_tolerance_hz),
+                               seed=seed, problem=problem)
+    return make_env(base, reward=dict(env_cfg.reward))
+
+
+def make_collector(env_fn, policy, collector_cfg, total_frames: int, init_random_frames: int,
+                   snapshot_state: dict | None = None):
+    """``Collector`` on one env process, ``MultiSyncCollector`` when ``num_workers > 1``.
+
+    snapshot_state: a ``FrequencyControlEnv.snapshot_state`` from a checkpoint, restored before the
+    collector's first reset so that it draws the snapshots the interrupted run was about to use
+    (single-process collector only).
+    """
+    # the policy reads only "observation": no InitTracker or other policy-side transforms to register
+    common = dict(frames_per_batch=int(collector_cfg.frames_per_batch), total_frames=total_frames,
+                  init_random_frames=init_random_frames, device="cpu", auto_register_policy_transforms=False)
+    if int(collector_cfg.num_workers) > 1:
+        return MultiSyncCollector([EnvCreator(env_fn)] * int(collector_cfg.num_workers), policy, **common)
+    env = env_fn()
+    if snapshot_state is not None:
+        env.base_env.load_snapshot_state(snapshot_state)
+    return Collector(env, policy, **common)
+
+
+def make_replay_buffer(buffer_cfg, batch_size: int) -> TensorDictReplayBuffer:
+    return TensorDictReplayBuffer(storage=LazyTensorStorage(int(buffer_cfg.size)), batch_size=int(batch_size))

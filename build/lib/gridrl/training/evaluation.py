@@ -1,0 +1,105 @@
+"""Deterministic evaluation of a policy on a dataset split (the paper's testing phase)."""
+from __future__ import annotations
+
+import platform
+import time
+
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from gridrl.envs import FrequencyControlEnv, make_env
+
+
+def hardware() -> str:
+    """The CPU this process runs on, for decision-time reports."""
+    name = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    name = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    return f"{name}, {torch.get_num_threads()} torch threads, {platform.system()}"
+
+
+def call_times_ms(fn, repeats: int, warmup: int = 5) -> np.ndarray:
+    """(repeats,) wall times (ms) of ``fn()`` calls, after ``warmup`` untimed ones."""
+    for _ in range(warmup):
+        fn()
+    times = np.empty(repeats)
+    for i in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times[i] = time.perf_counter() - start
+    return 1e3 * times
+
+
+@torch.no_grad()
+def decision_time_ms(policy, observation: torch.Tensor, repeats: int = 50) -> float:
+    """Median wall time (ms) of one deterministic decision for a single observation (batch 1)."""
+    from tensordict import TensorDict
+
+    td = TensorDict({"observation": observation[:1]}, [1])
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        return float(np.median(call_times_ms(lambda: policy(td.clone()), repeats)))
+
+
+@torch.no_grad()
+def evaluate_policy(policy, grid, problem, split: TensorDictBase, env_cfg, max_snapshots: int | None = None,
+                    batch_size: int = 500) -> dict:
+    """Run ``policy`` deterministically on the first ``max_snapshots`` of ``split``.
+
+    Returns aggregate figures (``success_rate`` in [0, 1], unsolved counts w.r.t. frequency and
+    flows, ``mean_return``, mean losses and eq. 23's loss difference against the benchmark) and
+    per-snapshot arrays under ``"per_snapshot"``.
+    """
+    n = split.batch_size[0] if max_snapshots is None else min(max_snapshots, split.batch_size[0])
+    batch = min(batch_size, n)
+    base = FrequencyControlEnv(grid, dataset=split[:n], batch_size=(batch,), max_steps=int(env_cfg.max_steps),
+                               freq_tolerance_hz=float(env_cfg.freq_tolerance_hz), sequential=True, problem=problem)
+    env = make_env(base, reward=dict(env_cfg.reward))
+    per = {k: [] for k in ("episode_reward", "episode_cost", "freq_ok", "flows_ok", "solved", "overflow_count",
+                           "loss_mw", "benchmark_loss_mw", "freq_dev_hz", "converged", "snapshot_index")}
+    done_rows = 0
+    tol = float(env_cfg.freq_tolerance_hz)
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        while done_rows < n:
+            base._cursor = done_rows  # episodes that end early are reset inside the rollout; realign
+            rollout = env.rollout(int(env_cfg.max_steps), policy, break_when_any_done=False)
+            take = min(batch, n - done_rows)
+            sl = slice(0, take)
+            # the state after the episode's last action, whether it ended early or not
+            done = rollout["next", "done"].squeeze(-1)
+            first_done = torch.where(done.any(-1), done.float().argmax(-1), torch.full(done.shape[:1], done.shape[-1] - 1))
+            final = rollout["next"][torch.arange(batch), first_done]
+            per["episode_reward"].append(final["episode_reward"][sl, 0].numpy())
+            per["episode_cost"].append(final["episode_cost"][sl, 0].numpy())
+            per["freq_ok"].append((final["freq_dev_hz"][sl, 0].abs() <= tol).numpy() & final["converged"][sl, 0].numpy())
+            per["flows_ok"].append((final["overflow_count"][sl, 0] == 0).numpy() & final["converged"][sl, 0].numpy())
+            per["solved"].append(final["solved"][sl, 0].numpy())
+            per["overflow_count"].append(final["overflow_count"][sl, 0].numpy())
+            per["loss_mw"].append(final["loss_mw"][sl, 0].double().numpy())
+            per["benchmark_loss_mw"].append(final["benchmark_loss_mw"][sl, 0].double().numpy())
+            per["freq_dev_hz"].append(final["freq_dev_hz"][sl, 0].double().numpy())
+            per["converged"].append(final["converged"][sl, 0].numpy())
+            per["snapshot_index"].append(rollout[..., 0]["snapshot_index"][sl, 0].numpy())
+            done_rows += take
+    per = {k: np.concatenate(v) for k, v in per.items()}
+    loss_diff_pct = 100.0 * (per["benchmark_loss_mw"] - per["loss_mw"]) / per["benchmark_loss_mw"]
+    per["loss_diff_pct"] = loss_diff_pct
+    return {
+        "total_cases": int(n),
+        "success_rate": float(per["solved"].mean()),
+        "unsolved_frequency": int((~per["freq_ok"]).sum()),
+        "unsolved_flows": int((~per["flows_ok"]).sum()),
+        "mean_return": float(per["episode_reward"].mean()),
+        "mean_cost": float(per["episode_cost"].mean()),
+        "mean_loss_mw": float(per["loss_mw"].mean()),
+        "mean_loss_diff_pct": float(loss_diff_pct[per["converged"]].mean()) if per["converged"].any() else float("nan"),
+        "diverged": int((~per["converged"]).sum()),
+        "per_snapshot": per,
+    }

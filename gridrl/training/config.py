@@ -1,0 +1,133 @@
+"""The train recipe's config: validation before any work, the grid it names, the learning-rate schedule."""
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from pathlib import Path
+
+from omegaconf import DictConfig, OmegaConf
+
+from gridrl.envs.transforms import C_SYS_KEYS, REWARD_VARIANTS
+from gridrl.errors import InputError
+from gridrl.grid import Grid, build_grid
+from gridrl.grid.overlay import bundled_overlay
+from gridrl.objectives.sac_lagrangian import COST_ESTIMATES, LAGRANGE_UPDATERS
+from gridrl.training.builders import ACTIVATIONS
+
+
+class ConfigError(InputError):
+    """A config value that would fail later in a run; the message names the key."""
+
+
+def _is_number(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def check_integer(cfg, key: str, low: int | None = None) -> None:
+    value = OmegaConf.select(cfg, key)
+    if not isinstance(value, int) or isinstance(value, bool) or (low is not None and value < low):
+        raise ConfigError(f"config {key}={value!r}: must be an integer" + (f" >= {low}" if low is not None else ""))
+
+
+def check_number(cfg, key: str, low: float | None = None, high: float | None = None, *, open_low: bool = False,
+                 open_high: bool = False, optional: bool = False) -> None:
+    """``key`` holds a finite number in [low, high] (``open_*``: the bound excluded); None allowed if ``optional``."""
+    value = OmegaConf.select(cfg, key)
+    if value is None and optional:
+        return
+    bad = not _is_number(value)
+    if not bad and low is not None:
+        bad = value <= low if open_low else value < low
+    if not bad and high is not None:
+        bad = value >= high if open_high else value > high
+    if bad:
+        lo = "" if low is None else f"{'>' if open_low else '>='} {low}"
+        hi = "" if high is None else f"{'<' if open_high else '<='} {high}"
+        rule = " and ".join(r for r in (lo, hi) if r)
+        raise ConfigError(f"config {key}={value!r}: must be a finite number{' ' + rule if rule else ''}"
+                          + (" or null" if optional else ""))
+
+
+def check_choice(cfg, key: str, allowed) -> None:
+    if OmegaConf.select(cfg, key) not in allowed:
+        raise ConfigError(f"config {key}={OmegaConf.select(cfg, key)!r}: must be one of {list(allowed)}")
+
+
+def validate_config(cfg: DictConfig) -> None:
+    """Refuse values that would only fail later in a run, naming the key (Hydra already refuses
+    unknown keys and groups). Raises ``ConfigError``."""
+    for key in ("seed", "dataset.seed"):
+        check_integer(cfg, key, low=0)
+    for key in ("collector.frames_per_batch", "collector.total_frames", "optim.batch_size", "buffer.size",
+                "eval.every_frames", "eval.n_snapshots", "env.batch_size", "env.max_steps", "dataset.n_test",
+                "dataset.n_workers", "torch_threads", "collector.num_workers"):
+        check_integer(cfg, key, low=1)
+    check_integer(cfg, "collector.init_random_frames", low=0)
+    check_integer(cfg, "algo.normalize_observation", low=0)
+    if cfg.buffer.size < cfg.optim.batch_size:
+        raise ConfigError(f"config buffer.size={cfg.buffer.size}: smaller than optim.batch_size={cfg.optim.batch_size}, "
+                          "so no batch could ever be sampled")
+    for key in ("optim.lr", "optim.utd_ratio", "env.freq_tolerance_hz", "algo.alpha", "env.reward.e1", "env.reward.e2",
+                "env.reward.e3", "env.reward.e4"):
+        check_number(cfg, key, low=0, open_low=True)
+    check_number(cfg, "optim.lr_end", low=0, open_low=True, optional=True)
+    check_number(cfg, "algo.lagrange_lr", low=0, open_low=True, optional=True)
+    check_number(cfg, "algo.gamma", low=0, high=1, open_low=True)
+    check_number(cfg, "algo.tau", low=0, high=1, open_low=True)
+    check_number(cfg, "algo.policy_average_decay", low=0, high=1, open_high=True)
+    check_number(cfg, "algo.cost_limit", low=0)
+    check_number(cfg, "algo.lagrange_init", low=0)
+    check_number(cfg, "env.reward.diverged_reward")
+    check_number(cfg, "time_budget_s", low=0)
+    if cfg.algo.target_entropy != "auto":
+        check_number(cfg, "algo.target_entropy")
+    hidden = OmegaConf.select(cfg, "algo.hidden")
+    if not hidden or any(not isinstance(h, int) or isinstance(h, bool) or h < 1 for h in hidden):
+        raise ConfigError(f"config algo.hidden={hidden!r}: must be a non-empty list of positive layer widths")
+    for key, allowed in {"env.reward.variant": REWARD_VARIANTS, "env.reward.c_sys": C_SYS_KEYS,
+                         "algo.lagrange_updater": LAGRANGE_UPDATERS, "algo.cost_estimate": COST_ESTIMATES,
+                         "algo.activation": tuple(ACTIVATIONS), "algo.safe": (True, False),
+                         "algo.value_network": (True, False), "algo.fixed_alpha": (True, False)}.items():
+        check_choice(cfg, key, allowed)
+    if cfg.dataset.path and not Path(cfg.dataset.path).exists():
+        raise ConfigError(f"config dataset.path={cfg.dataset.path!r}: no such dataset")
+
+
+def annealed_lr(cfg: DictConfig, frames: int, seconds: float) -> float:
+    """Network learning rate: linear from ``optim.lr`` to ``optim.lr_end`` (None: constant) over the
+    run, whose progress is the larger of frames / total_frames and seconds / time_budget_s."""
+    lr, lr_end = float(cfg.optim.lr), cfg.optim.get("lr_end")
+    if lr_end is None:
+        return lr
+    progress = frames / max(int(cfg.collector.total_frames), 1)
+    if float(cfg.time_budget_s) > 0:
+        progress = max(progress, seconds / float(cfg.time_budget_s))
+    return lr + (float(lr_end) - lr) * min(progress, 1.0)
+
+
+def hydra_overlay_path(group: str = "grid") -> Path | None:
+    """The file Hydra composed the ``group`` config from (a user's ``--config-dir`` or the bundled
+    overlays), so that an overlay's relative ``case:`` resolves against its own folder; None outside Hydra."""
+    from hydra.core.hydra_config import HydraConfig
+
+    if not HydraConfig.initialized():
+        return None
+    runtime = HydraConfig.get().runtime
+    choice = runtime.choices.get(group)
+    if not choice:
+        return None
+    for source in runtime.config_sources:
+        if source.schema == "file":
+            candidate = Path(source.path) / group / f"{choice}.yaml"
+            if candidate.is_file():
+                return candidate
+    return bundled_overlay(str(choice))
+
+
+def grid_from_cfg(grid_cfg: DictConfig | Mapping, overlay_path: Path | None = None) -> Grid:
+    """The ``Grid`` a (composed) grid config describes; a relative ``case`` resolves against
+    ``overlay_path``'s folder (default: the file Hydra read it from, else the bundled overlay of that name)."""
+    data = OmegaConf.to_container(grid_cfg, resolve=True) if isinstance(grid_cfg, DictConfig) else dict(grid_cfg)
+    if overlay_path is None:
+        overlay_path = hydra_overlay_path() or bundled_overlay(str(data.get("name", "")))
+    return build_grid(data, overlay_path=overlay_path)
