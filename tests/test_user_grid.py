@@ -87,8 +87,12 @@ def test_recipes_run_on_a_user_grid_from_a_config_dir(user_dir, tmp_path):
 def test_installed_wheel_ships_every_bundled_grid(tmp_path):
     """Build the wheel, install it into a fresh venv (dependencies borrowed from this one) and load
     every bundled grid from a folder outside the checkout."""
+    source = tmp_path / "source"  # a copy, so that setuptools' build/ folder stays out of the checkout
+    shutil.copytree(ROOT / "gridrl", source / "gridrl", ignore=shutil.ignore_patterns("__pycache__"))
+    for name in ("pyproject.toml", "README.md"):
+        shutil.copy(ROOT / name, source / name)
     wheel_dir = tmp_path / "dist"
-    built = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(wheel_dir), str(ROOT)],
+    built = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(wheel_dir), str(source)],
                            capture_output=True, text=True, timeout=600)
     assert built.returncode == 0, built.stderr[-3000:]
     wheel = next(wheel_dir.glob("gridrl-*.whl"))
