@@ -1,4 +1,5 @@
-"""Snapshot-dataset throughput: ``python benchmarks/dataset_throughput.py --grids ieee39,ieee118,activsg2000 --n 512 --workers 1,2``.
+"""Snapshot-dataset throughput:
+``python benchmarks/dataset_throughput.py --grids ieee39,ieee118,activsg2000 --n 512 --workers 1,2``.
 
 For every bundled grid (overlays in ``gridrl/conf/grid``), times ``generate_snapshots`` without the oracle
 (sampling only: pre, post and benchmark power flows) and with it, on each worker count, and projects
@@ -10,6 +11,7 @@ share is the difference between the two runs. The setup (building the problem: n
 and limits) is timed once in-process and kept out of the per-snapshot rate, then added back once in
 the projection.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -43,8 +45,9 @@ def time_setup(grid) -> float:
 
 
 def time_generate(grid, n: int, workers: int, oracle: bool, chunk_size: int, seed: int):
-    config = DatasetConfig(n_snapshots=n, test_size=0, seed=seed, chunk_size=chunk_size, n_workers=workers,
-                           oracle=oracle)
+    config = DatasetConfig(
+        n_snapshots=n, test_size=0, seed=seed, chunk_size=chunk_size, n_workers=workers, oracle=oracle
+    )
     start = time.perf_counter()
     data = generate_snapshots(grid, config, progress=False)
     return time.perf_counter() - start, data
@@ -55,9 +58,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--grids", default="ieee39,ieee118,activsg2000", help="comma-separated grid names")
     ap.add_argument("--n", type=int, default=512, help="snapshots per timed run")
     ap.add_argument("--workers", default="1,2", help="comma-separated worker counts")
-    ap.add_argument("--chunk-size", type=int, default=None,
-                    help=f"snapshots per chunk (default: {DatasetConfig.chunk_size}, or less so that every worker "
-                         "gets at least 4 chunks; one chunk is one worker's task)")
+    ap.add_argument(
+        "--chunk-size",
+        type=int,
+        default=None,
+        help=f"snapshots per chunk (default: {DatasetConfig.chunk_size}, or less so that every worker "
+        "gets at least 4 chunks; one chunk is one worker's task)",
+    )
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
     workers = [int(w) for w in _csv(args.workers)]
@@ -73,8 +80,9 @@ def main(argv: list[str] | None = None) -> int:
             continue
         grid = load_grid(name)
         setup_s = time_setup(grid)
-        print(f"{name}: {grid.n_bus} buses, {grid.n_gen} generators, {grid.n_monitored} monitored; "
-              f"setup {setup_s:.2f} s")
+        print(
+            f"{name}: {grid.n_bus} buses, {grid.n_gen} generators, {grid.n_monitored} monitored; setup {setup_s:.2f} s"
+        )
         measured = {}
         for w in workers:
             t_sample, _ = time_generate(grid, args.n, w, False, chunk, args.seed)
@@ -83,12 +91,20 @@ def main(argv: list[str] | None = None) -> int:
             per_sample = max(t_sample - setup_s, 1e-9) / args.n
             per_full = max(t_full - setup_s, 1e-9) / args.n
             measured[w] = per_full
-            rows.append(dict(
-                grid=name, workers=w, sample_s=t_sample, full_s=t_full,
-                rate_sample=args.n / t_sample, rate_full=args.n / t_full,
-                ms_sampling=1e3 * per_sample, ms_oracle=1e3 * max(per_full - per_sample, 0.0),
-                oracle_solve_ms=float(data["oracle", "solve_ms"].mean()),
-                feasible=float(data["oracle", "feasible"].double().mean())))
+            rows.append(
+                dict(
+                    grid=name,
+                    workers=w,
+                    sample_s=t_sample,
+                    full_s=t_full,
+                    rate_sample=args.n / t_sample,
+                    rate_full=args.n / t_full,
+                    ms_sampling=1e3 * per_sample,
+                    ms_oracle=1e3 * max(per_full - per_sample, 0.0),
+                    oracle_solve_ms=float(data["oracle", "solve_ms"].mean()),
+                    feasible=float(data["oracle", "feasible"].double().mean()),
+                )
+            )
             print(f"  {w} worker(s): sampling {t_sample:.2f} s, with oracle {t_full:.2f} s")
         if PROJECT_WORKERS in measured:
             per, how = measured[PROJECT_WORKERS], "measured"
@@ -104,16 +120,23 @@ def main(argv: list[str] | None = None) -> int:
         print("no grid to time")
         return 1
     print()
-    print(f"| grid | workers | snapshots/s (sampling) | snapshots/s (+oracle) | ms/snap sampling (3 PF) | "
-          f"ms/snap oracle | oracle solve ms (per worker) | oracle feasible | "
-          f"{PROJECT_N:,} snapshots, benchmark+oracle labels, {PROJECT_WORKERS} workers | target |")
+    print(
+        f"| grid | workers | snapshots/s (sampling) | snapshots/s (+oracle) | ms/snap sampling (3 PF) | "
+        f"ms/snap oracle | oracle solve ms (per worker) | oracle feasible | "
+        f"{PROJECT_N:,} snapshots, benchmark+oracle labels, {PROJECT_WORKERS} workers | target |"
+    )
     print("|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         target = TARGET_MIN.get(r["grid"])
-        verdict = "-" if target is None else (f"<= {target:.0f} min: " + ("met" if r["project_min"] <= target else "MISSED"))
-        print(f"| {r['grid']} | {r['workers']} | {r['rate_sample']:.0f} | {r['rate_full']:.0f} | {r['ms_sampling']:.2f} | "
-              f"{r['ms_oracle']:.2f} | {r['oracle_solve_ms']:.2f} | {r['feasible']:.1%} | "
-              f"{r['project_min']:.1f} min ({r['project_how']}) | {verdict} |")
+        verdict = (
+            "-" if target is None else (f"<= {target:.0f} min: " + ("met" if r["project_min"] <= target else "MISSED"))
+        )
+        print(
+            f"| {r['grid']} | {r['workers']} | {r['rate_sample']:.0f} | {r['rate_full']:.0f} | "
+            f"{r['ms_sampling']:.2f} | "
+            f"{r['ms_oracle']:.2f} | {r['oracle_solve_ms']:.2f} | {r['feasible']:.1%} | "
+            f"{r['project_min']:.1f} min ({r['project_how']}) | {verdict} |"
+        )
     return 0
 
 

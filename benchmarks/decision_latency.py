@@ -11,6 +11,7 @@ proposals, ranking; "(+ state PF)" also solves the snapshot's own post-disturban
 ``timings_ms`` up to validation are summed): the oracle's time is in the evaluation report.
 Peer in the same run: one raw lightsim2grid ``ac_pf`` of the grid.
 """
+
 import argparse
 
 import numpy as np
@@ -43,15 +44,25 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(1)
     print("torch threads: 1 unless said; milliseconds, p50 / p99")
-    print("| grid | network | policy alone | policy alone, 2 threads | policy alone, int8 | ensemble of 5 + validation "
-          "| (+ state PF) | raw ac_pf |")
+    print(
+        "| grid | network | policy alone | policy alone, 2 threads | policy alone, int8 | ensemble of 5 + validation "
+        "| (+ state PF) | raw ac_pf |"
+    )
     print("|---|---|---|---|---|---|---|---|")
     for name in args.grids.split(","):
         grid = load_grid(name)
         problem = ControlProblem(grid)
         batch = SnapshotSampler(problem).sample(args.snapshots, np.random.default_rng(0))
-        snaps = [Snapshot(batch.gen_setpoint_mw[i], batch.load_p_mw[i], batch.load_q_mvar[i], batch.hvdc_post_mw[i],
-                          int(batch.branch_outage[i])) for i in range(args.snapshots)]
+        snaps = [
+            Snapshot(
+                batch.gen_setpoint_mw[i],
+                batch.load_p_mw[i],
+                batch.load_q_mvar[i],
+                batch.hvdc_p_mw[i],
+                int(batch.branch_outage[i]),
+            )
+            for i in range(args.snapshots)
+        ]
         posts = [batch.post.rows(slice(i, i + 1)) for i in range(args.snapshots)]
         model, v0 = problem.engine.model, problem.engine.v_init
         raw = time_calls(lambda: model.ac_pf(v0.copy(), 20, 1e-8), max(args.repeats // 4, 20))
@@ -80,8 +91,12 @@ def main() -> None:
                 return percentiles(times[5:])
 
             ensemble, with_pf = ensemble_ms(True), ensemble_ms(False)
-            print(f"| {name} | {label} | {alone[0]:.3f} / {alone[1]:.3f} | {alone2[0]:.3f} / {alone2[1]:.3f} | {alone8[0]:.3f} / {alone8[1]:.3f} | {ensemble[0]:.2f} / {ensemble[1]:.2f} | "
-                  f"{with_pf[0]:.2f} / {with_pf[1]:.2f} | {raw[0]:.3f} / {raw[1]:.3f} |", flush=True)
+            print(
+                f"| {name} | {label} | {alone[0]:.3f} / {alone[1]:.3f} | {alone2[0]:.3f} / {alone2[1]:.3f} | "
+                f"{alone8[0]:.3f} / {alone8[1]:.3f} | {ensemble[0]:.2f} / {ensemble[1]:.2f} | "
+                f"{with_pf[0]:.2f} / {with_pf[1]:.2f} | {raw[0]:.3f} / {raw[1]:.3f} |",
+                flush=True,
+            )
 
 
 if __name__ == "__main__":

@@ -7,6 +7,7 @@ Peers in the same run: one raw ``ac_pf`` call at a time, and the raw threaded sw
 64 injections (``ScenarioSweepCPP.compute`` alone, no result extraction), which bounds the env from above.
 The "overhead" column is the env's time per step beyond the raw sweep (TorchRL, transforms, NumPy).
 """
+
 import argparse
 import time
 
@@ -66,7 +67,11 @@ def main() -> None:
         grid = load_grid(name)
         problem = ControlProblem(grid, n_threads=args.threads)
         n = 256 if grid.n_bus < 500 else 64
-        train, _, _ = make_dataset(grid, DatasetConfig(n_snapshots=n + 1, test_size=1, oracle=False, chunk_size=n, store_states=True), progress=False)
+        train, _, _ = make_dataset(
+            grid,
+            DatasetConfig(n_snapshots=n + 1, test_size=1, oracle=False, chunk_size=n, store_states=True),
+            progress=False,
+        )
         raw = raw_rate(problem, args.seconds)
         for batch in map(int, args.batches.split(",")):
             if batch > n:
@@ -75,8 +80,11 @@ def main() -> None:
             rate = env_rate(make_env(base), batch, args.seconds)
             sweep = raw_sweep_rate(problem, base, args.seconds)
             overhead_ms = (1 / rate - 1 / sweep) * 1e3
-            print(f"| {name} | {batch} | {rate:,.0f} | {raw:,.0f} | {sweep:,.0f} | {rate / sweep:.2f} | {overhead_ms:.3f} |",
-                  flush=True)
+            print(
+                f"| {name} | {batch} | {rate:,.0f} | {raw:,.0f} | {sweep:,.0f} | {rate / sweep:.2f} | "
+                f"{overhead_ms:.3f} |",
+                flush=True,
+            )
 
 
 if __name__ == "__main__":

@@ -19,6 +19,7 @@ warm-up round; a sample budget per measurement keeps the whole run to about two 
 
 Run: ``python benchmarks/powerflow.py [--grids ieee39,ieee118,activsg2000] [--repeats 200]``
 """
+
 from __future__ import annotations
 
 import argparse
@@ -43,8 +44,11 @@ with warnings.catch_warnings():
 
 # Fallbacks while there is no bundled overlay for a grid: the bundled case with a minimal mapping.
 FALLBACK = {
-    "ieee118": {"name": "ieee118", "case": "pglib_opf_case118_ieee.m",
-                "monitored": {"ties": "none", "flowgates": [{"name": "f_1_2", "branches": [[1, 2]]}]}},
+    "ieee118": {
+        "name": "ieee118",
+        "case": "pglib_opf_case118_ieee.m",
+        "monitored": {"ties": "none", "flowgates": [{"name": "f_1_2", "branches": [[1, 2]]}]},
+    },
     "activsg2000": {"name": "activsg2000", "case": "case_ACTIVSg2000.m"},
 }
 BATCHES = (64, 1024)
@@ -104,8 +108,10 @@ def bench_grid(name: str, repeats: int, budget_s: float) -> tuple[list[tuple], s
 
     def raw_read():
         v = raw()
-        model.get_line_res1(); model.get_line_res2()
-        model.get_trafo_res1(); model.get_trafo_res2()
+        model.get_line_res1()
+        model.get_line_res2()
+        model.get_trafo_res1()
+        model.get_trafo_res2()
         model.get_gen_res()
         return v
 
@@ -116,8 +122,21 @@ def bench_grid(name: str, repeats: int, budget_s: float) -> tuple[list[tuple], s
     nit_raw = model.get_algo().get_nb_iter()
     m = measure({"adapter": lambda: e1.solve(one), "raw": raw, "raw_read": raw_read}, repeats, budget_s)
     t_raw, t_raw_read = m["raw"][0], m["raw_read"][0]
-    rows.append((name, grid.n_bus, "single row", 1, m["adapter"][0] * 1e3, t_raw * 1e3, t_raw_read * 1e3,
-                 m["adapter"][0] / t_raw_read, None, None, m["adapter"][1]))
+    rows.append(
+        (
+            name,
+            grid.n_bus,
+            "single row",
+            1,
+            m["adapter"][0] * 1e3,
+            t_raw * 1e3,
+            t_raw_read * 1e3,
+            m["adapter"][0] / t_raw_read,
+            None,
+            None,
+            m["adapter"][1],
+        )
+    )
 
     n_line, n_trafo = len(e1._line_rows), len(e1._trafo_rows)
     for batch in BATCHES:
@@ -128,8 +147,9 @@ def bench_grid(name: str, repeats: int, budget_s: float) -> tuple[list[tuple], s
             sweep.nb_thread = threads
             sweep.compute_gen_results = True
             c = np.ascontiguousarray
-            lp, lq, gp, hp = (c(a, dtype=np.float64) for a in (inp.load_p_mw, inp.load_q_mvar, inp.gen_p_mw,
-                                                              inp.hvdc_p_mw))
+            lp, lq, gp, hp = (
+                c(a, dtype=np.float64) for a in (inp.load_p_mw, inp.load_q_mvar, inp.gen_p_mw, inp.hvdc_p_mw)
+            )
             no_lines, no_trafos = np.zeros((batch, n_line), bool), np.zeros((batch, n_trafo), bool)
             state = {"contingencies_set": False, "converged": []}
 
@@ -137,7 +157,9 @@ def bench_grid(name: str, repeats: int, budget_s: float) -> tuple[list[tuple], s
                 state["converged"].append(bool(eng.solve(inp).converged.all()))
 
             def raw_sweep():
-                sweep.modify_load_p(lp); sweep.modify_load_q(lq); sweep.modify_gen_p(gp)
+                sweep.modify_load_p(lp)
+                sweep.modify_load_q(lq)
+                sweep.modify_gen_p(gp)
                 if hp.shape[1]:
                     sweep.modify_sgen_p(hp)
                 if not state["contingencies_set"]:  # as the adapter: set once, they do not change
@@ -147,31 +169,62 @@ def bench_grid(name: str, repeats: int, budget_s: float) -> tuple[list[tuple], s
                         sweep.set_contingency_trafos(no_trafos)
                     state["contingencies_set"] = True
                 sweep.compute(v0, max_iter, tol)
-                sweep.converged_mask(); sweep.get_voltages(); sweep.compute_branch_results(); sweep.get_gen_results()
+                sweep.converged_mask()
+                sweep.get_voltages()
+                sweep.compute_branch_results()
+                sweep.get_gen_results()
 
             m = measure({"adapter": adapter, "sweep": raw_sweep}, max(1, repeats // 20), budget_s)
             assert all(state["converged"]), f"{name}: batch {batch} did not converge"
             per_row, sweep_row = m["adapter"][0] / batch, m["sweep"][0] / batch
-            rows.append((name, grid.n_bus, f"batch {batch}", threads, per_row * 1e3, t_raw * 1e3, t_raw_read * 1e3,
-                         per_row / t_raw_read, sweep_row * 1e3, per_row / sweep_row, m["adapter"][1]))
-    note = (f"{name}: {grid.summary()}; from {source}; Newton iterations {nit_raw} (raw) / "
-            f"{int(check.n_iter[0])} (adapter); max |dVm| adapter vs raw {dvm:.1e} p.u.")
+            rows.append(
+                (
+                    name,
+                    grid.n_bus,
+                    f"batch {batch}",
+                    threads,
+                    per_row * 1e3,
+                    t_raw * 1e3,
+                    t_raw_read * 1e3,
+                    per_row / t_raw_read,
+                    sweep_row * 1e3,
+                    per_row / sweep_row,
+                    m["adapter"][1],
+                )
+            )
+    note = (
+        f"{name}: {grid.summary()}; from {source}; Newton iterations {nit_raw} (raw) / "
+        f"{int(check.n_iter[0])} (adapter); max |dVm| adapter vs raw {dvm:.1e} p.u."
+    )
     return rows, note
 
 
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--grids", default="ieee39,ieee118,activsg2000",
-                    help="comma-separated grid names (bundled overlays, or ieee118/activsg2000 fallbacks)")
-    ap.add_argument("--repeats", type=int, default=200,
-                    help="samples per single-row measurement (batches take repeats/20, at least 1)")
-    ap.add_argument("--budget", type=float, default=2.0,
-                    help="seconds of sampling per measurement at most (a call longer than half of it is timed once)")
+    ap.add_argument(
+        "--grids",
+        default="ieee39,ieee118,activsg2000",
+        help="comma-separated grid names (bundled overlays, or ieee118/activsg2000 fallbacks)",
+    )
+    ap.add_argument(
+        "--repeats",
+        type=int,
+        default=200,
+        help="samples per single-row measurement (batches take repeats/20, at least 1)",
+    )
+    ap.add_argument(
+        "--budget",
+        type=float,
+        default=2.0,
+        help="seconds of sampling per measurement at most (a call longer than half of it is timed once)",
+    )
     args = ap.parse_args(argv)
     warnings.simplefilter("ignore")
     t0 = time.perf_counter()
-    print(f"lightsim2grid {lightsim2grid.__version__}, numpy {np.__version__}, Python {platform.python_version()}, "
-          f"{os.cpu_count()} CPUs")
+    print(
+        f"lightsim2grid {lightsim2grid.__version__}, numpy {np.__version__}, Python {platform.python_version()}, "
+        f"{os.cpu_count()} CPUs"
+    )
     all_rows, notes = [], []
     for name in [g.strip() for g in args.grids.split(",") if g.strip()]:
         rows, note = bench_grid(name, args.repeats, args.budget)
@@ -179,17 +232,41 @@ def main(argv=None) -> None:
         notes.append(note)
         print(f"done {name} ({time.perf_counter() - t0:.0f} s)", file=sys.stderr, flush=True)
 
-    print("\nms per AC power flow (median). adapter = PowerFlowEngine.solve (primary response on);"
-          "\nraw = LSGrid.ac_pf on engine.model, same V0 and injections; +read = with get_line/trafo_res1/2, get_gen_res;"
-          "\nraw sweep = ScenarioSweepCPP driven directly with the same rows and threads.\n")
-    hdr = ("grid", "buses", "mode", "threads", "adapter", "raw ac_pf", "raw ac_pf+read", "adapter/(raw+read)",
-           "raw sweep", "adapter/sweep", "samples")
+    print(
+        "\nms per AC power flow (median). adapter = PowerFlowEngine.solve (primary response on);"
+        "\nraw = LSGrid.ac_pf on engine.model, same V0 and injections; +read = with get_line/trafo_res1/2, get_gen_res;"
+        "\nraw sweep = ScenarioSweepCPP driven directly with the same rows and threads.\n"
+    )
+    hdr = (
+        "grid",
+        "buses",
+        "mode",
+        "threads",
+        "adapter",
+        "raw ac_pf",
+        "raw ac_pf+read",
+        "adapter/(raw+read)",
+        "raw sweep",
+        "adapter/sweep",
+        "samples",
+    )
     print("| " + " | ".join(hdr) + " |")
     print("|" + "---|" * len(hdr))
     fmt = lambda x, d=3: "-" if x is None else f"{x:.{d}f}"
     for r in all_rows:
-        cells = [r[0], str(r[1]), r[2], str(r[3]), fmt(r[4]), fmt(r[5]), fmt(r[6]), fmt(r[7], 2) + "x",
-                 fmt(r[8]), "-" if r[9] is None else fmt(r[9], 2) + "x", str(r[10])]
+        cells = [
+            r[0],
+            str(r[1]),
+            r[2],
+            str(r[3]),
+            fmt(r[4]),
+            fmt(r[5]),
+            fmt(r[6]),
+            fmt(r[7], 2) + "x",
+            fmt(r[8]),
+            "-" if r[9] is None else fmt(r[9], 2) + "x",
+            str(r[10]),
+        ]
         print("| " + " | ".join(cells) + " |")
     print()
     for n in notes:

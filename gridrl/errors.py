@@ -3,6 +3,7 @@
 An ``InputError`` names the file, key or item at fault in one line and is raised before any work
 starts; the recipes print it without a traceback (a traceback means a bug in gridrl).
 """
+
 from __future__ import annotations
 
 import functools

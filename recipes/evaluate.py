@@ -1,5 +1,6 @@
 """Evaluation report for trained agents (Tables II and III, eq. 23, Figs. 4-6, oracle, ensemble):
 ``python recipes/evaluate.py runs=[multirun/train/ieee39/ssac] out=docs/results/ieee39``."""
+
 import sys
 from pathlib import Path
 
@@ -18,8 +19,13 @@ def main(cfg: DictConfig) -> None:
     torch.set_num_threads(int(cfg.torch_threads))
     runs = [to_absolute_path(str(r)) for r in (cfg.runs if not isinstance(cfg.runs, str) else [cfg.runs])]
     out = Path(to_absolute_path(str(cfg.out)))
-    report = make_report(runs, out, ensemble=bool(cfg.ensemble), max_snapshots=cfg.max_snapshots,
-                         command="python recipes/evaluate.py " + " ".join(sys.argv[1:]))
+    report = make_report(
+        runs,
+        out,
+        ensemble=bool(cfg.ensemble),
+        max_snapshots=cfg.max_snapshots,
+        command="python recipes/evaluate.py " + " ".join(sys.argv[1:]),
+    )
     print((out / "report.md").read_text())
     print(f"written: {out}/report.md, report.json, agents.csv, {', '.join(report['figures'])}")
 

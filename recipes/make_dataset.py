@@ -1,4 +1,5 @@
 """Generate a labelled snapshot dataset: ``python recipes/make_dataset.py grid=ieee39 n_snapshots=... seed=...``."""
+
 import json
 
 import hydra
@@ -12,14 +13,23 @@ from gridrl.training.config import grid_from_cfg
 @hydra.main(version_base=None, config_path="../conf", config_name="make_dataset")
 @exit_on_input_error
 def main(cfg: DictConfig) -> None:
-    config = DatasetConfig(n_snapshots=cfg.n_snapshots, test_size=cfg.test_size, seed=cfg.seed,
-                           chunk_size=cfg.chunk_size, n_workers=cfg.n_workers, oracle=cfg.oracle,
-                           store_states=cfg.store_states, freq_tolerance_hz=cfg.freq_tolerance_hz)
+    config = DatasetConfig(
+        n_snapshots=cfg.n_snapshots,
+        test_size=cfg.test_size,
+        seed=cfg.seed,
+        chunk_size=cfg.chunk_size,
+        n_workers=cfg.n_workers,
+        oracle=cfg.oracle,
+        store_states=cfg.store_states,
+        freq_tolerance_hz=cfg.freq_tolerance_hz,
+    )
     grid = grid_from_cfg(cfg.grid)
     print(grid.summary())
     train, test, meta = make_dataset(grid, config, out_dir=cfg.out_dir)
-    print(f"wrote {cfg.out_dir}: {meta['n_train']} train / {meta['n_test']} test snapshots "
-          f"in {meta['seconds']:.1f} s ({meta['snapshots_per_s']:.0f} snapshots/s)")
+    print(
+        f"wrote {cfg.out_dir}: {meta['n_train']} train / {meta['n_test']} test snapshots "
+        f"in {meta['seconds']:.1f} s ({meta['snapshots_per_s']:.0f} snapshots/s)"
+    )
     for name, split in (("train", train), ("test", test)):
         if split.batch_size[0] == 0:
             continue
@@ -28,7 +38,11 @@ def main(cfg: DictConfig) -> None:
         if "oracle" in split.keys():
             rows["Oracle"] = split["oracle", "overflow_count"].numpy()
         print(overflow_table(rows))
-        print(json.dumps({k: round(v, 4) if isinstance(v, float) else v for k, v in dataset_summary(split).items()}, indent=1))
+        print(
+            json.dumps(
+                {k: round(v, 4) if isinstance(v, float) else v for k, v in dataset_summary(split).items()}, indent=1
+            )
+        )
 
 
 if __name__ == "__main__":

@@ -1,4 +1,5 @@
 """Train an SSAC (or SAC) agent and print its evaluation: ``python recipes/train.py [key=value ...]``."""
+
 from pathlib import Path
 
 import hydra
@@ -17,10 +18,14 @@ def main(cfg: DictConfig) -> float:
     result = train(cfg, run_dir)
     print(f"\nEvaluation on {result['total_cases']} held-out snapshots ({result['hardware']}):")
     print(table_ii([result]))
-    print(f"overflows met while training: {result['train_cost_cumulative']:.0f}; "
-          f"{result['train_frames']} env steps in {result['train_seconds']:.0f} s")
-    print(f"full report (Tables II-III, figures, oracle, validated ensemble): "
-          f"python recipes/evaluate.py runs=[{run_dir}] out={run_dir}/report")
+    print(
+        f"overflows met while training: {result['train_cost_cumulative']:.0f}; "
+        f"{result['train_frames']} env steps in {result['train_seconds']:.0f} s"
+    )
+    print(
+        f"full report (Tables II-III, figures, oracle, validated ensemble): "
+        f"python recipes/evaluate.py runs=[{run_dir}] out={run_dir}/report"
+    )
     return result["success_rate"]
 
 

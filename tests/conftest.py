@@ -1,9 +1,9 @@
 """Shared test helpers and fixtures."""
+
 from pathlib import Path
 
 import numpy as np
 import pytest
-
 from hydra import compose, initialize_config_dir
 
 from gridrl.grid import load_grid
@@ -27,11 +27,25 @@ CONF = str(Path(__file__).resolve().parents[1] / "conf")
 def train_cfg(tmp_path, *overrides):
     """The train recipe's config, shrunk to a run of seconds on ieee39 (cache under ``tmp_path``)."""
     with initialize_config_dir(config_dir=CONF, version_base=None):
-        return compose("train", overrides=[
-            "algo.hidden=[64,64]", "collector.total_frames=2048", "collector.init_random_frames=256",
-            "collector.frames_per_batch=64", "optim.utd_ratio=0.5", "optim.batch_size=128", "eval.every_frames=1024",
-            "eval.n_snapshots=100", "dataset.n_test=100", "dataset.oracle=false", f"dataset.cache_dir={tmp_path}",
-            "progress=false", *overrides], return_hydra_config=False)
+        return compose(
+            "train",
+            overrides=[
+                "algo.hidden=[64,64]",
+                "collector.total_frames=2048",
+                "collector.init_random_frames=256",
+                "collector.frames_per_batch=64",
+                "optim.utd_ratio=0.5",
+                "optim.batch_size=128",
+                "eval.every_frames=1024",
+                "eval.n_snapshots=100",
+                "dataset.n_test=100",
+                "dataset.oracle=false",
+                f"dataset.cache_dir={tmp_path}",
+                "progress=false",
+                *overrides,
+            ],
+            return_hydra_config=False,
+        )
 
 
 @pytest.fixture(scope="module")

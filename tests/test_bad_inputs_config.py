@@ -1,6 +1,7 @@
 """Bad recipe configs: each is refused with one line naming the key, before any work, without a traceback.
 
 The table below is the record of the bad inputs tried (override -> the message shown)."""
+
 import re
 import subprocess
 import sys
@@ -64,20 +65,32 @@ def test_bad_dataset_config_is_refused_naming_the_key(fields, message):
 
 
 def _recipe(tmp_path, script, *overrides):
-    return subprocess.run([sys.executable, str(ROOT / "recipes" / script), *overrides, f"hydra.run.dir={tmp_path}/run"],
-                          capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    return subprocess.run(
+        [sys.executable, str(ROOT / "recipes" / script), *overrides, f"hydra.run.dir={tmp_path}/run"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=tmp_path,
+    )
 
 
-@pytest.mark.parametrize("script, override, message", [
-    ("train.py", "algo.gamma=1.5", r"^error: config algo.gamma=1.5: must be a finite number > 0 and <= 1$"),
-    ("train.py", "buffer.size=10", r"^error: config buffer.size=10: smaller than optim.batch_size=256"),
-    ("make_dataset.py", "freq_tolerance_hz=-1", r"^error: dataset config freq_tolerance_hz=-1: must be a positive"),
-    ("train.py", "algo=nope", r"Could not find 'algo/nope'"),  # Hydra's own refusal of unknown groups and keys
-    ("train.py", "optim.learning_rate=0.1", r"Could not override 'optim.learning_rate'"),
-])
+@pytest.mark.parametrize(
+    "script, override, message",
+    [
+        ("train.py", "algo.gamma=1.5", r"^error: config algo.gamma=1.5: must be a finite number > 0 and <= 1$"),
+        ("train.py", "buffer.size=10", r"^error: config buffer.size=10: smaller than optim.batch_size=256"),
+        ("make_dataset.py", "freq_tolerance_hz=-1", r"^error: dataset config freq_tolerance_hz=-1: must be a positive"),
+        ("train.py", "algo=nope", r"Could not find 'algo/nope'"),  # Hydra's own refusal of unknown groups and keys
+        ("train.py", "optim.learning_rate=0.1", r"Could not override 'optim.learning_rate'"),
+    ],
+)
 def test_recipe_prints_one_line_and_does_no_work(tmp_path, script, override, message):
-    run = _recipe(tmp_path, script, override, f"dataset.cache_dir={tmp_path}/cache" if script == "train.py"
-                  else f"out_dir={tmp_path}/data")
+    run = _recipe(
+        tmp_path,
+        script,
+        override,
+        f"dataset.cache_dir={tmp_path}/cache" if script == "train.py" else f"out_dir={tmp_path}/data",
+    )
     assert run.returncode != 0
     assert re.search(message, run.stderr.strip(), re.M), run.stderr[-2000:]
     assert "Traceback" not in run.stderr

@@ -4,6 +4,7 @@ One table: (description, how to build the bad input, expected exception, regex o
 the file and its ``:line``). Each builder writes its input under ``tmp_path`` and returns (the call that must fail,
 the file the message must start with, or the "overlay of <name>" label for a mapping).
 """
+
 from __future__ import annotations
 
 import copy
@@ -28,47 +29,56 @@ IEEE39 = yaml.safe_load((ROOT / "gridrl" / "conf" / "grid" / "ieee39.yaml").read
 # ---------------------------------------------------------------------------------------------- builders
 def overlay(edit):
     """The bundled ieee39 overlay, edited by ``edit(data)``, written to tmp_path/bad.yaml; load_grid(it)."""
+
     def build(tmp_path: Path):
         data = copy.deepcopy(IEEE39)
         edit(data)
         path = tmp_path / "bad.yaml"
         path.write_text(yaml.safe_dump(data, sort_keys=False))
         return (lambda: load_grid(path)), str(path)
+
     return build
 
 
 def mapping(edit):
     """The ieee39 overlay as a mapping for build_grid (no file): the message starts with 'overlay of ieee39'."""
+
     def build(tmp_path: Path):
         data = copy.deepcopy(IEEE39)
         edit(data)
         return (lambda: build_grid(data)), "overlay of ieee39"
+
     return build
 
 
 def case(edit, name: str = "bad.m"):
     """case39's matrices, edited by ``edit(base, bus, gen, branch)`` (returns base), written with
     write_case; load_grid of the .m path."""
+
     def build(tmp_path: Path):
         c = read_matpower(CASE39)
         bus, gen, branch = c.bus.copy(), c.gen.copy(), c.branch.copy()
         base = edit(c.base_mva, bus, gen, branch)
         path = write_case(tmp_path / name, base, bus, gen, branch)
         return (lambda: load_grid(path)), str(path)
+
     return build
 
 
 def case_text(edit):
     """case39.m's text edited by ``edit(text)``; load_grid of the .m path."""
+
     def build(tmp_path: Path):
         path = tmp_path / "bad.m"
         path.write_text(edit(CASE39.read_text()))
         return (lambda: load_grid(path)), str(path)
+
     return build
 
 
 def case_and_overlay(edit_case, edit_overlay):
     """An edited case39 (bad.m) next to an edited ieee39 overlay (bad.yaml, case: bad.m)."""
+
     def build(tmp_path: Path):
         c = read_matpower(CASE39)
         bus, gen, branch = c.bus.copy(), c.gen.copy(), c.branch.copy()
@@ -80,21 +90,30 @@ def case_and_overlay(edit_case, edit_overlay):
         path = tmp_path / "bad.yaml"
         path.write_text(yaml.safe_dump(data, sort_keys=False))
         return (lambda: load_grid(path)), str(path)
+
     return build
 
 
 def radial_case_with_outages(tmp_path: Path):
     """A 3-bus radial case (every branch islands) whose overlay asks for line outages."""
-    bus = np.array([[1, 3, 0, 0, 0, 0, 1, 1, 0, 345, 1, 1.1, 0.9],
-                    [2, 1, 100, 20, 0, 0, 1, 1, 0, 345, 1, 1.1, 0.9],
-                    [3, 1, 100, 20, 0, 0, 1, 1, 0, 345, 1, 1.1, 0.9]], dtype=float)
+    bus = np.array(
+        [
+            [1, 3, 0, 0, 0, 0, 1, 1, 0, 345, 1, 1.1, 0.9],
+            [2, 1, 100, 20, 0, 0, 1, 1, 0, 345, 1, 1.1, 0.9],
+            [3, 1, 100, 20, 0, 0, 1, 1, 0, 345, 1, 1.1, 0.9],
+        ],
+        dtype=float,
+    )
     gen = np.array([[1, 200, 0, 100, -100, 1, 100, 1, 500, 0]], dtype=float)
-    branch = np.array([[1, 2, 0.01, 0.1, 0, 0, 0, 0, 0, 0, 1],
-                       [2, 3, 0.01, 0.1, 0, 0, 0, 0, 0, 0, 1]], dtype=float)
+    branch = np.array([[1, 2, 0.01, 0.1, 0, 0, 0, 0, 0, 0, 1], [2, 3, 0.01, 0.1, 0, 0, 0, 0, 0, 0, 1]], dtype=float)
     write_case(tmp_path / "radial3.m", 100.0, bus, gen, branch)
-    data = {"name": "radial3", "case": "radial3.m", "hvdc": [{"name": "h", "bus": 3, "p_mw": 50.0}],
-            "monitored": {"ties": "none", "flowgates": [{"name": "f12", "branches": [[1, 2]]}]},
-            "scenario": {"line_outage_probability": 0.1}}
+    data = {
+        "name": "radial3",
+        "case": "radial3.m",
+        "hvdc": [{"name": "h", "bus": 3, "p_mw": 50.0}],
+        "monitored": {"ties": "none", "flowgates": [{"name": "f12", "branches": [[1, 2]]}]},
+        "scenario": {"line_outage_probability": 0.1},
+    }
     path = tmp_path / "radial3.yaml"
     path.write_text(yaml.safe_dump(data))
     return (lambda: load_grid(path)), str(path)
@@ -129,14 +148,17 @@ def _set(path: str, value):
         for k in keys[:-1]:
             node = node[int(k)] if isinstance(node, list) else node.setdefault(k, {})
         node[int(keys[-1]) if isinstance(node, list) else keys[-1]] = value
+
     return edit
 
 
 def _cell(array: str, row: int, col: int, value: float):
     """A case edit setting ``array[row, col]`` (0-based) to ``value``."""
+
     def edit(base, bus, gen, branch):
         {"bus": bus, "gen": gen, "branch": branch}[array][row, col] = value
         return base
+
     return edit
 
 
@@ -148,12 +170,14 @@ def _bus(fn):
     def edit(base, bus, gen, branch):
         fn(bus)
         return base
+
     return edit
 
 
 def _branch_out(f: int, t: int):
     def edit(bus, gen, branch):
         branch[(branch[:, 0] == f) & (branch[:, 1] == t), BR_STATUS] = 0
+
     return edit
 
 
@@ -164,82 +188,206 @@ def _drop(key: str):
 # ---------------------------------------------------------------------------------------------- the table
 BAD_INPUTS = [
     # 1. limits
-    ("negative limit margin", overlay(_set("limits.margin_mw", -5)), GridConfigError,
-     r"limits\.margin_mw: expected a number >= 0, got -5"),
-    ("rating rule with scale 0", overlay(_set("limits", {"rule": "rating", "scale": 0})), GridConfigError,
-     r"limits\.scale: expected a number > 0, got 0"),
+    (
+        "negative limit margin",
+        overlay(_set("limits.margin_mw", -5)),
+        GridConfigError,
+        r"limits\.margin_mw: expected a number >= 0, got -5",
+    ),
+    (
+        "rating rule with scale 0",
+        overlay(_set("limits", {"rule": "rating", "scale": 0})),
+        GridConfigError,
+        r"limits\.scale: expected a number > 0, got 0",
+    ),
     # 2. probabilities, fractions, load scale
-    ("monopole probability 1.5", overlay(_set("scenario.monopole_probability", 1.5)), GridConfigError,
-     r"scenario\.monopole_probability: expected a number in \[0, 1\], got 1\.5"),
-    ("line outage probability -0.1", overlay(_set("scenario.line_outage_probability", -0.1)), GridConfigError,
-     r"scenario\.line_outage_probability: expected a number in \[0, 1\], got -0\.1"),
-    ("max shed fraction 2", overlay(_set("controllable_loads.max_shed_fraction", 2)), GridConfigError,
-     r"controllable_loads\.max_shed_fraction: expected a number in \[0, 1\], got 2"),
-    ("load scale with one number", overlay(_set("scenario.load_scale", [0.9])), GridConfigError,
-     r"scenario\.load_scale: expected \[low, high\]"),
-    ("load scale with a word", overlay(_set("scenario.load_scale", ["low", 1.1])), GridConfigError,
-     r"scenario\.load_scale\[0\]: expected a number > 0, got 'low'"),
-    ("load scale low > high", overlay(_set("scenario.load_scale", [1.2, 1.0])), GridConfigError,
-     r"scenario\.load_scale: expected \[low, high\] with low <= high"),
+    (
+        "monopole probability 1.5",
+        overlay(_set("scenario.monopole_probability", 1.5)),
+        GridConfigError,
+        r"scenario\.monopole_probability: expected a number in \[0, 1\], got 1\.5",
+    ),
+    (
+        "line outage probability -0.1",
+        overlay(_set("scenario.line_outage_probability", -0.1)),
+        GridConfigError,
+        r"scenario\.line_outage_probability: expected a number in \[0, 1\], got -0\.1",
+    ),
+    (
+        "max shed fraction 2",
+        overlay(_set("controllable_loads.max_shed_fraction", 2)),
+        GridConfigError,
+        r"controllable_loads\.max_shed_fraction: expected a number in \[0, 1\], got 2",
+    ),
+    (
+        "load scale with one number",
+        overlay(_set("scenario.load_scale", [0.9])),
+        GridConfigError,
+        r"scenario\.load_scale: expected \[low, high\]",
+    ),
+    (
+        "load scale with a word",
+        overlay(_set("scenario.load_scale", ["low", 1.1])),
+        GridConfigError,
+        r"scenario\.load_scale\[0\]: expected a number > 0, got 'low'",
+    ),
+    (
+        "load scale low > high",
+        overlay(_set("scenario.load_scale", [1.2, 1.0])),
+        GridConfigError,
+        r"scenario\.load_scale: expected \[low, high\] with low <= high",
+    ),
     # 3. NaN / Inf in the case's numeric blocks
-    ("NaN in bus VM", case(_cell("bus", 4, VM, np.nan)), CaseFormatError,
-     r"mpc\.bus row 5, column 8 \(VM\) is nan"),
-    ("Inf in gen PMAX", case(_cell("gen", 2, PMAX, np.inf)), CaseFormatError,
-     r"mpc\.gen row 3, column 9 \(PMAX\) is inf"),
-    ("-Inf in branch BR_X", case(_cell("branch", 6, BR_X, -np.inf)), CaseFormatError,
-     r"mpc\.branch row 7, column 4 \(BR_X\) is -inf"),
-    ("Inf in gencost", case_text(lambda t: t.replace("\t2\t0\t0\t3\t0.01\t0.3\t0.2;", "\t2\t0\t0\t3\tInf\t0.3\t0.2;", 1)),
-     CaseFormatError, r"mpc\.gencost row 1, column 5 \(COST\[1\]\) is inf"),
+    ("NaN in bus VM", case(_cell("bus", 4, VM, np.nan)), CaseFormatError, r"mpc\.bus row 5, column 8 \(VM\) is nan"),
+    (
+        "Inf in gen PMAX",
+        case(_cell("gen", 2, PMAX, np.inf)),
+        CaseFormatError,
+        r"mpc\.gen row 3, column 9 \(PMAX\) is inf",
+    ),
+    (
+        "-Inf in branch BR_X",
+        case(_cell("branch", 6, BR_X, -np.inf)),
+        CaseFormatError,
+        r"mpc\.branch row 7, column 4 \(BR_X\) is -inf",
+    ),
+    (
+        "Inf in gencost",
+        case_text(lambda t: t.replace("\t2\t0\t0\t3\t0.01\t0.3\t0.2;", "\t2\t0\t0\t3\tInf\t0.3\t0.2;", 1)),
+        CaseFormatError,
+        r"mpc\.gencost row 1, column 5 \(COST\[1\]\) is inf",
+    ),
     # 4. baseMVA
     ("baseMVA 0", case(_base(0.0)), CaseFormatError, r"mpc\.baseMVA must be a finite number > 0, got 0\.0"),
     ("baseMVA NaN", case(_base(float("nan"))), CaseFormatError, r"mpc\.baseMVA must be a finite number > 0, got nan"),
     # 5. duplicate bus numbers
-    ("duplicate bus number 5", case(_cell("bus", 9, BUS_I, 5)), CaseFormatError,
-     r"mpc\.bus: duplicate bus number\(s\) \[5\] \(bus 5 is in rows \[5, 10\]\)"),
+    (
+        "duplicate bus number 5",
+        case(_cell("bus", 9, BUS_I, 5)),
+        CaseFormatError,
+        r"mpc\.bus: duplicate bus number\(s\) \[5\] \(bus 5 is in rows \[5, 10\]\)",
+    ),
     # 6. reference bus, bus types
-    ("no reference bus", case(_cell("bus", 30, BUS_TYPE, 2)), CaseFormatError,
-     r"mpc\.bus has no reference bus \(BUS_TYPE 3\)"),
-    ("two reference buses", case(_cell("bus", 29, BUS_TYPE, 3)), CaseFormatError,
-     r"mpc\.bus has 2 reference buses \(BUS_TYPE 3\): buses \[30, 31\]"),
-    ("bus type 5", case(_cell("bus", 0, BUS_TYPE, 5)), CaseFormatError,
-     r"mpc\.bus row 1 \(bus 1\), column 2 \(BUS_TYPE\): 5 is not a bus type"),
+    (
+        "no reference bus",
+        case(_cell("bus", 30, BUS_TYPE, 2)),
+        CaseFormatError,
+        r"mpc\.bus has no reference bus \(BUS_TYPE 3\)",
+    ),
+    (
+        "two reference buses",
+        case(_cell("bus", 29, BUS_TYPE, 3)),
+        CaseFormatError,
+        r"mpc\.bus has 2 reference buses \(BUS_TYPE 3\): buses \[30, 31\]",
+    ),
+    (
+        "bus type 5",
+        case(_cell("bus", 0, BUS_TYPE, 5)),
+        CaseFormatError,
+        r"mpc\.bus row 1 \(bus 1\), column 2 \(BUS_TYPE\): 5 is not a bus type",
+    ),
     # 7. outage candidates
-    ("outage candidate that islands", overlay(_set("scenario.outage_candidates", [[2, 30]])), GridConfigError,
-     (r"scenario\.outage_candidates\[0\]: branch 2-30 \(row 5 of mpc\.branch\): its outage islands the network "
-      r"\(bus \[30\] would be cut off\)")),
-    ("outage candidate that is monitored", overlay(_set("scenario.outage_candidates", [[1, 2], [3, 4]])),
-     GridConfigError, r"scenario\.outage_candidates\[1\]: branch 3-4 \(row 6 of mpc\.branch\) is monitored \(tie 'tie_3_4'\)"),
-    ("outage candidate out of service", case_and_overlay(_branch_out(1, 2), _set("scenario.outage_candidates", [[2, 1]])),
-     GridConfigError, r"scenario\.outage_candidates\[0\]: branch 1-2 \(row 1 of mpc\.branch\) is out of service"),
-    ("line outages but no candidate", radial_case_with_outages, GridConfigError,
-     r"scenario\.line_outage_probability is 0\.1 but no branch can be taken out"),
+    (
+        "outage candidate that islands",
+        overlay(_set("scenario.outage_candidates", [[2, 30]])),
+        GridConfigError,
+        (
+            r"scenario\.outage_candidates\[0\]: branch 2-30 \(row 5 of mpc\.branch\): its outage islands the network "
+            r"\(bus \[30\] would be cut off\)"
+        ),
+    ),
+    (
+        "outage candidate that is monitored",
+        overlay(_set("scenario.outage_candidates", [[1, 2], [3, 4]])),
+        GridConfigError,
+        r"scenario\.outage_candidates\[1\]: branch 3-4 \(row 6 of mpc\.branch\) is monitored \(tie 'tie_3_4'\)",
+    ),
+    (
+        "outage candidate out of service",
+        case_and_overlay(_branch_out(1, 2), _set("scenario.outage_candidates", [[2, 1]])),
+        GridConfigError,
+        r"scenario\.outage_candidates\[0\]: branch 1-2 \(row 1 of mpc\.branch\) is out of service",
+    ),
+    (
+        "line outages but no candidate",
+        radial_case_with_outages,
+        GridConfigError,
+        r"scenario\.line_outage_probability is 0\.1 but no branch can be taken out",
+    ),
     # 8. non-numeric or out-of-range numbers
-    ("frequency_hz: abc", overlay(_set("frequency_hz", "abc")), GridConfigError,
-     r"frequency_hz: expected a number > 0, got 'abc'"),
-    ("frequency_hz: 0", overlay(_set("frequency_hz", 0)), GridConfigError, r"frequency_hz: expected a number > 0, got 0"),
-    ("hvdc[0].p_mw: lots", overlay(_set("hvdc.0.p_mw", "lots")), GridConfigError,
-     r"hvdc\[0\]\.p_mw: expected a number > 0, got 'lots'"),
-    ("hvdc[0].poles: 1.5", overlay(_set("hvdc.0.poles", 1.5)), GridConfigError,
-     r"hvdc\[0\]\.poles: expected an integer >= 1, got 1\.5"),
+    (
+        "frequency_hz: abc",
+        overlay(_set("frequency_hz", "abc")),
+        GridConfigError,
+        r"frequency_hz: expected a number > 0, got 'abc'",
+    ),
+    (
+        "frequency_hz: 0",
+        overlay(_set("frequency_hz", 0)),
+        GridConfigError,
+        r"frequency_hz: expected a number > 0, got 0",
+    ),
+    (
+        "hvdc[0].p_mw: lots",
+        overlay(_set("hvdc.0.p_mw", "lots")),
+        GridConfigError,
+        r"hvdc\[0\]\.p_mw: expected a number > 0, got 'lots'",
+    ),
+    (
+        "hvdc[0].poles: 1.5",
+        overlay(_set("hvdc.0.poles", 1.5)),
+        GridConfigError,
+        r"hvdc\[0\]\.poles: expected an integer >= 1, got 1\.5",
+    ),
     ("droop_pu: x", overlay(_set("droop_pu", "x")), GridConfigError, r"droop_pu: expected a number > 0, got 'x'"),
-    ("droop_pu: .inf", overlay(_set("droop_pu", float("inf"))), GridConfigError,
-     r"droop_pu: expected a number > 0, got inf"),
-    ("load_damping: [1]", overlay(_set("load_damping", [1])), GridConfigError,
-     r"load_damping: expected a number >= 0, got \[1\]"),
-    ("margin_mw: a", overlay(_set("limits.margin_mw", "a")), GridConfigError,
-     r"limits\.margin_mw: expected a number >= 0, got 'a'"),
-    ("flowgate bus number: x", overlay(_set("monitored.flowgates", [{"name": "fx", "branches": [["x", 2]]}])),
-     GridConfigError, r"flowgate 'fx'\.branches\[0\]\[0\]: expected an integer, got 'x'"),
-    ("frequency_hz: abc (mapping)", mapping(_set("frequency_hz", "abc")), GridConfigError,
-     r"frequency_hz: expected a number > 0, got 'abc'"),
+    (
+        "droop_pu: .inf",
+        overlay(_set("droop_pu", float("inf"))),
+        GridConfigError,
+        r"droop_pu: expected a number > 0, got inf",
+    ),
+    (
+        "load_damping: [1]",
+        overlay(_set("load_damping", [1])),
+        GridConfigError,
+        r"load_damping: expected a number >= 0, got \[1\]",
+    ),
+    (
+        "margin_mw: a",
+        overlay(_set("limits.margin_mw", "a")),
+        GridConfigError,
+        r"limits\.margin_mw: expected a number >= 0, got 'a'",
+    ),
+    (
+        "flowgate bus number: x",
+        overlay(_set("monitored.flowgates", [{"name": "fx", "branches": [["x", 2]]}])),
+        GridConfigError,
+        r"flowgate 'fx'\.branches\[0\]\[0\]: expected an integer, got 'x'",
+    ),
+    (
+        "frequency_hz: abc (mapping)",
+        mapping(_set("frequency_hz", "abc")),
+        GridConfigError,
+        r"frequency_hz: expected a number > 0, got 'abc'",
+    ),
     # 9. no HVDC infeed
-    ("bare .m without overlay", bare_case, GridConfigError,
-     (r"no HVDC infeed: the disturbance is an HVDC block, so the overlay must list at least one under 'hvdc:'.*"
-      r"write it in my_case\.yaml next to the case or pass overlay=\.\.\.")),
+    (
+        "bare .m without overlay",
+        bare_case,
+        GridConfigError,
+        (
+            r"no HVDC infeed: the disturbance is an HVDC block, so the overlay must list at least one under 'hvdc:'.*"
+            r"write it in my_case\.yaml next to the case or pass overlay=\.\.\."
+        ),
+    ),
     ("overlay without hvdc", overlay(_drop("hvdc")), GridConfigError, r"hvdc: no HVDC infeed"),
     # 10. relative case paths: the overlay's folder, not the cwd
-    ("case only in the cwd", relative_case_only_in_cwd, GridConfigError,
-     r"case: file 'only_here\.m' not found \(looked in \[.*conf/only_here\.m', .*data/only_here\.m'\]\)"),
+    (
+        "case only in the cwd",
+        relative_case_only_in_cwd,
+        GridConfigError,
+        r"case: file 'only_here\.m' not found \(looked in \[.*conf/only_here\.m', .*data/only_here\.m'\]\)",
+    ),
 ]
 
 
@@ -252,7 +400,7 @@ def test_bad_input_is_refused_at_load_naming_file_and_key(tmp_path, monkeypatch,
     msg = str(info.value)
     assert "\n" not in msg, msg
     assert msg.startswith(where), (where, msg)
-    assert re.match(rf"(:\d+)?: {pattern}", msg[len(where):]), (pattern, msg)  # file[:line]: key ...
+    assert re.match(rf"(:\d+)?: {pattern}", msg[len(where) :]), (pattern, msg)  # file[:line]: key ...
 
 
 def test_user_grid_in_its_own_folder_loads_from_another_cwd(tmp_path, monkeypatch):

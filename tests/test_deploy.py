@@ -1,12 +1,20 @@
 """Deployment: exported policies match the PyTorch policy, and validated ensemble decisions are safe."""
+
 import numpy as np
 import pytest
 import torch
 from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from gridrl.deploy import (EnsembleDecider, Snapshot, SnapshotError, deterministic_policy, export_policy, load_policy,
-                           quantize_policy)
+from gridrl.deploy import (
+    EnsembleDecider,
+    Snapshot,
+    SnapshotError,
+    deterministic_policy,
+    export_policy,
+    load_policy,
+    quantize_policy,
+)
 from gridrl.envs import observation_size
 from gridrl.scenarios.dataset import DatasetConfig, grid_fingerprint, make_dataset
 from gridrl.training.builders import make_actor, normalizers
@@ -26,8 +34,15 @@ def _actor(grid, seed: int):
 
 def _save(tmp_path, problem, seed: int, **meta_overrides):
     grid = problem.grid
-    meta = {"grid": grid.name, "fingerprint": grid_fingerprint(problem), "obs_size": observation_size(grid),
-            "n_actions": grid.n_plant, "algo": "ssac", "seed": seed, **meta_overrides}
+    meta = {
+        "grid": grid.name,
+        "fingerprint": grid_fingerprint(problem),
+        "obs_size": observation_size(grid),
+        "n_actions": grid.n_plant,
+        "algo": "ssac",
+        "seed": seed,
+        **meta_overrides,
+    }
     path = tmp_path / f"run{seed}"
     path.mkdir()
     save_policy(path / "policy.pt", _actor(grid, seed), meta, {"algo": {"hidden": HIDDEN, "activation": "relu"}})
@@ -49,7 +64,9 @@ def test_plain_and_exported_policies_match_the_torchrl_actor(grid, tmp_path):
         plain = policy(obs)
     assert torch.allclose(plain, reference, atol=1e-6)
     exported = torch.export.load(export_policy(policy, tmp_path / "policy.pt2", observation_size(grid))).module()
-    scripted = torch.jit.load(str(export_policy(policy, tmp_path / "policy.ts", observation_size(grid), fmt="torchscript")))
+    scripted = torch.jit.load(
+        str(export_policy(policy, tmp_path / "policy.ts", observation_size(grid), fmt="torchscript"))
+    )
     for served in (exported, scripted):
         assert torch.allclose(served(obs), reference, atol=1e-6)
         assert torch.allclose(served(obs[:1]), reference[:1], atol=1e-6)  # batch size is dynamic
@@ -94,8 +111,12 @@ def test_validated_ensemble_never_executes_an_overflow_where_the_oracle_is_feasi
         # independent re-check of what would be executed
         snap = Snapshot.from_mapping(test_split[i])
         check = problem.solve(snap.inputs(decision.gen_setpoint_mw[None], decision.shed_mw[None]))
-        executed_ok = bool(check.converged[0] and problem.overflow_count(check)[0] == 0 and problem.frequency_ok(check)[0]
-                           and problem.units_within_limits(decision.gen_setpoint_mw[None])[0])
+        executed_ok = bool(
+            check.converged[0]
+            and problem.overflow_count(check)[0] == 0
+            and problem.frequency_ok(check)[0]
+            and problem.units_within_limits(decision.gen_setpoint_mw[None])[0]
+        )
         assert executed_ok == decision.feasible
         if oracle_feasible[i]:
             assert decision.feasible and decision.overflow_count == 0
@@ -109,7 +130,7 @@ def test_validated_ensemble_never_executes_an_overflow_where_the_oracle_is_feasi
 
 def test_bad_snapshots_are_refused(problem, tmp_path, test_split):
     decider = EnsembleDecider.from_runs(problem, [_save(tmp_path, problem, 6)], fallback="benchmark")
-    row = {k: test_split[0][k].numpy().copy() for k in ("gen_setpoint_mw", "load_p_mw", "load_q_mvar", "hvdc_post_mw")}
+    row = {k: test_split[0][k].numpy().copy() for k in ("gen_setpoint_mw", "load_p_mw", "load_q_mvar", "hvdc_p_mw")}
     row["load_p_mw"][4] = np.nan
     with pytest.raises(SnapshotError, match=r"load_p_mw is not finite at rows \[4\]"):
         decider.decide(row)
@@ -118,6 +139,10 @@ def test_bad_snapshots_are_refused(problem, tmp_path, test_split):
         decider.decide(row)
     with pytest.raises(SnapshotError, match="missing"):
         decider.decide({"load_p_mw": row["load_p_mw"]})
-    ok = {k: test_split[0][k].numpy() for k in ("gen_setpoint_mw", "load_p_mw", "load_q_mvar", "hvdc_post_mw")}
+    ok = {k: test_split[0][k].numpy() for k in ("gen_setpoint_mw", "load_p_mw", "load_q_mvar", "hvdc_p_mw")}
     decision = decider.decide(ok)
-    assert decision.source in ("agent 0", "benchmark") and set(decision.timings_ms) >= {"observation", "policies", "total"}
+    assert decision.source in ("agent 0", "benchmark") and set(decision.timings_ms) >= {
+        "observation",
+        "policies",
+        "total",
+    }

@@ -1,4 +1,5 @@
 """The TorchRL env, its reward/cost transforms and the gymnasium registration."""
+
 import gymnasium
 import numpy as np
 import pytest
@@ -15,7 +16,9 @@ from gridrl.scenarios.dataset import DatasetConfig, make_dataset
 
 @pytest.fixture(scope="module")
 def dataset(grid):
-    train, test, _ = make_dataset(grid, DatasetConfig(n_snapshots=96, test_size=32, seed=5, oracle=False), progress=False)
+    train, test, _ = make_dataset(
+        grid, DatasetConfig(n_snapshots=96, test_size=32, seed=5, oracle=False), progress=False
+    )
     return train, test
 
 
@@ -29,11 +32,28 @@ def test_gymnasium_env_checker_and_info():
     env = gymnasium.make("gridrl/FrequencyControl-v0", grid="ieee39")
     check_env(env.unwrapped)
     obs, info = env.reset(seed=3)
-    for key in ("cost", "solved", "converged", "freq_dev_hz", "imbalance_mw", "loss_mw", "overflow_count",
-                "monitored_loading", "bus_vm_pu", "bus_va_deg", "bus_p_inj_mw", "bus_q_inj_mvar",
-                "branch_p_from_mw", "branch_p_to_mw", "gen_p_mw", "gen_q_mvar"):
+    for key in (
+        "cost",
+        "solved",
+        "converged",
+        "freq_dev_hz",
+        "imbalance_mw",
+        "loss_mw",
+        "overflow_count",
+        "monitored_loading_frac",
+        "bus_vm_pu",
+        "bus_va_deg",
+        "bus_p_inj_mw",
+        "bus_q_inj_mvar",
+        "branch_p_from_mw",
+        "branch_p_to_mw",
+        "gen_p_mw",
+        "gen_q_mvar",
+    ):
         assert key in info
-    assert info["bus_vm_pu"].shape == (39,) and info["branch_p_from_mw"].shape == (46,) and info["gen_p_mw"].shape == (10,)
+    assert (
+        info["bus_vm_pu"].shape == (39,) and info["branch_p_from_mw"].shape == (46,) and info["gen_p_mw"].shape == (10,)
+    )
     obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
     assert terminated and not truncated  # one-shot decision by default
     assert info["cost"] == info["overflow_count"]
@@ -58,7 +78,7 @@ def test_reward_and_cost_recomputed_from_info():
     for _ in range(30):
         _, reward, _, _, info = env.step(rng.uniform(-0.2, 1.0, size=env.action_space.shape).astype(np.float32))
         limit = base.problem.limit_mw
-        flow = info["monitored_loading"] * limit
+        flow = info["monitored_loading_frac"] * limit
         d_overflow = float((np.clip(flow - limit, 0, None) ** 2).sum())
         freq_ok = abs(info["freq_dev_hz"]) <= 0.02
         if d_overflow == 0 and freq_ok:
@@ -66,7 +86,9 @@ def test_reward_and_cost_recomputed_from_info():
         else:
             expected = -d_overflow / 1e4 - abs(info["imbalance_mw"]) / 100.0
         assert reward == pytest.approx(expected, rel=1e-4, abs=1e-4)
-        assert info["cost"] == float((flow > limit + 1e-6 * np.abs(limit)).sum()) or info["cost"] == info["overflow_count"]
+        assert (
+            info["cost"] == float((flow > limit + 1e-6 * np.abs(limit)).sum()) or info["cost"] == info["overflow_count"]
+        )
         assert info["solved"] == (info["overflow_count"] == 0 and freq_ok)
         env.reset()
 

@@ -1,4 +1,5 @@
 """Checks of the grid layer: bundled cases, MATPOWER reader errors, overlay validation, row order."""
+
 from __future__ import annotations
 
 import re
@@ -9,7 +10,12 @@ import pytest
 import yaml
 
 from gridrl.grid import (
-    CaseFormatError, GridConfigError, available_grids, build_grid, load_grid, read_matpower,
+    CaseFormatError,
+    GridConfigError,
+    available_grids,
+    build_grid,
+    load_grid,
+    read_matpower,
 )
 from gridrl.grid.matpower import BUS_AREA, BUS_I, F_BUS, GEN_BUS, PD, PMAX, QD, T_BUS
 from tests.conftest import write_case
@@ -20,14 +26,20 @@ CASE39 = DATA / "case39.m"
 
 def _monitor_first_branch(case: Path) -> dict:
     c = read_matpower(case)
-    return {"ties": "none", "flowgates": [{"name": "f", "branches": [[int(c.branch[0, F_BUS]), int(c.branch[0, T_BUS])]]}]}
+    return {
+        "ties": "none",
+        "flowgates": [{"name": "f", "branches": [[int(c.branch[0, F_BUS]), int(c.branch[0, T_BUS])]]}],
+    }
 
 
 def _base39(**extra) -> dict:
     """A valid overlay mapping on case39 of this file's own (the bundled overlay may be retuned)."""
-    data = {"name": "t39", "case": "case39.m",
-            "hvdc": [{"name": "hvdc_bus8", "bus": 8, "p_mw": 500.0, "poles": 2}],
-            "monitored": {"ties": "all", "flowgates": [{"name": "into_area_1", "into_area": 1}]}}
+    data = {
+        "name": "t39",
+        "case": "case39.m",
+        "hvdc": [{"name": "hvdc_bus8", "bus": 8, "p_mw": 500.0, "poles": 2}],
+        "monitored": {"ties": "all", "flowgates": [{"name": "into_area_1", "into_area": 1}]},
+    }
     data.update(extra)
     return data
 
@@ -50,10 +62,13 @@ def test_ieee39_sizes():
     assert (same.n_bus, same.n_branch, same.n_gen, same.n_area) == (39, 46, 10, 3)
 
 
-@pytest.mark.parametrize("case, sizes, n_area", [
-    ("pglib_opf_case118_ieee.m", (118, 186, 54), 1),
-    ("case_ACTIVSg2000.m", (2000, 3206, 544), 8),
-])
+@pytest.mark.parametrize(
+    "case, sizes, n_area",
+    [
+        ("pglib_opf_case118_ieee.m", (118, 186, 54), 1),
+        ("case_ACTIVSg2000.m", (2000, 3206, 544), 8),
+    ],
+)
 def test_bundled_case_sizes(case, sizes, n_area):
     g = build_grid({"name": "x", "case": case, "monitored": _monitor_first_branch(DATA / case)}, require_hvdc=False)
     assert (g.n_bus, g.n_branch, g.n_gen) == sizes
@@ -109,16 +124,30 @@ def _edit_first_row(text: str, block: str, fn) -> str:
 MALFORMED = {
     "unterminated_bus": (lambda t: _drop_block_end(t, "bus"), r"mpc\.bus = \[ is never closed"),
     "unterminated_last": (lambda t: _drop_block_end(t, "gencost"), r"mpc\.gencost = \[ is never closed"),
-    "non_number": (lambda t: _edit_first_row(t, "gen", lambda r: r.replace("250", "25O", 1)), r"mpc\.gen holds a non-number"),
-    "ragged_first_row": (lambda t: _edit_first_row(t, "branch", lambda r: r.rstrip().rstrip(";").rsplit(None, 1)[0] + ";"),
-                         r"mpc\.branch row 1 has 12 columns, the other rows have 13"),
-    "ragged_row": (lambda t: t.replace("\t3\t18\t0.0011", "\t3\t18\t0.0011\t0.5", 1),
-                   r"mpc\.branch row 7 has 14 columns, the other rows have 13"),
+    "non_number": (
+        lambda t: _edit_first_row(t, "gen", lambda r: r.replace("250", "25O", 1)),
+        r"mpc\.gen holds a non-number",
+    ),
+    "ragged_first_row": (
+        lambda t: _edit_first_row(t, "branch", lambda r: r.rstrip().rstrip(";").rsplit(None, 1)[0] + ";"),
+        r"mpc\.branch row 1 has 12 columns, the other rows have 13",
+    ),
+    "ragged_row": (
+        lambda t: t.replace("\t3\t18\t0.0011", "\t3\t18\t0.0011\t0.5", 1),
+        r"mpc\.branch row 7 has 14 columns, the other rows have 13",
+    ),
     "missing_gen": (lambda t: re.sub(r"mpc\.gen = \[.*?\];", "", t, count=1, flags=re.S), r"no 'mpc\.gen"),
     "missing_base": (lambda t: t.replace("mpc.baseMVA = 100;", ""), "baseMVA"),
-    "too_few_columns": (lambda t: re.sub(r"(mpc\.bus = \[)(.*?)(\];)",
-                                         lambda m: m.group(1) + "\n\t1\t1\t0\t0;\n" + m.group(3), t, count=1, flags=re.S),
-                        r"mpc\.bus has 4 columns"),
+    "too_few_columns": (
+        lambda t: re.sub(
+            r"(mpc\.bus = \[)(.*?)(\];)",
+            lambda m: m.group(1) + "\n\t1\t1\t0\t0;\n" + m.group(3),
+            t,
+            count=1,
+            flags=re.S,
+        ),
+        r"mpc\.bus has 4 columns",
+    ),
 }
 
 
@@ -169,17 +198,27 @@ BAD_OVERLAYS = {
     "unknown_hvdc_bus": (dict(hvdc=[{"name": "h", "bus": 999, "p_mw": 100.0}]), ["hvdc[0].bus", "999"]),
     "unknown_area_bus": (dict(areas={1: ["1-38"], 2: [39, 4000]}), ["areas.2", "4000"]),
     "unknown_controllable_bus": (dict(controllable_loads={"buses": [3, 777]}), ["controllable_loads.buses", "777"]),
-    "unknown_flowgate_branch": (dict(monitored={"ties": "all", "flowgates": [{"name": "fg_x", "branches": [[1, 2], [1, 39], [1, 20]]}]}),
-                                ["flowgate 'fg_x'", "branches[2]", "1-20"]),
-    "flowgate_without_branches": (dict(monitored={"ties": "all", "flowgates": [{"name": "empty_fg", "branches": []}]}),
-                                  ["flowgate 'empty_fg'", "no branches"]),
-    "flowgate_without_any_key": (dict(monitored={"ties": "none", "flowgates": [{"name": "bare"}]}),
-                                 ["flowgate 'bare'", "no branches"]),
+    "unknown_flowgate_branch": (
+        dict(monitored={"ties": "all", "flowgates": [{"name": "fg_x", "branches": [[1, 2], [1, 39], [1, 20]]}]}),
+        ["flowgate 'fg_x'", "branches[2]", "1-20"],
+    ),
+    "flowgate_without_branches": (
+        dict(monitored={"ties": "all", "flowgates": [{"name": "empty_fg", "branches": []}]}),
+        ["flowgate 'empty_fg'", "no branches"],
+    ),
+    "flowgate_without_any_key": (
+        dict(monitored={"ties": "none", "flowgates": [{"name": "bare"}]}),
+        ["flowgate 'bare'", "no branches"],
+    ),
     "unknown_top_level_key": (dict(hvcd=[{"bus": 8, "p_mw": 100.0}]), ["hvcd"]),
-    "unknown_area_for_flowgate": (dict(monitored={"ties": "all", "flowgates": [{"name": "fa", "into_area": 9}]}),
-                                  ["flowgate 'fa'", "unknown area 9"]),
-    "unknown_circuit": (dict(monitored={"ties": "none", "flowgates": [{"name": "fc", "branches": [[1, 2, 2]]}]}),
-                        ["flowgate 'fc'", "circuit 2"]),
+    "unknown_area_for_flowgate": (
+        dict(monitored={"ties": "all", "flowgates": [{"name": "fa", "into_area": 9}]}),
+        ["flowgate 'fa'", "unknown area 9"],
+    ),
+    "unknown_circuit": (
+        dict(monitored={"ties": "none", "flowgates": [{"name": "fc", "branches": [[1, 2, 2]]}]}),
+        ["flowgate 'fc'", "circuit 2"],
+    ),
     "bad_limit_rule": (dict(limits={"rule": "thermal"}), ["limits.rule", "thermal"]),
     "bad_scenario_key": (dict(scenario={"load_scal": [0.9, 1.1]}), ["scenario", "load_scal"]),
     "bad_droop": (dict(droop_pu=[0.05] * 3), ["droop_pu"]),
@@ -237,8 +276,9 @@ def test_islanded_network_is_rejected(tmp_path):
     other[BUS_I] = 41
     br = c.branch[0].copy()
     br[F_BUS], br[T_BUS] = 40, 41
-    path2 = write_case(tmp_path / "island39b.m", c.base_mva, np.vstack([c.bus, lone, other]), c.gen,
-                       np.vstack([c.branch, br]))
+    path2 = write_case(
+        tmp_path / "island39b.m", c.base_mva, np.vstack([c.bus, lone, other]), c.gen, np.vstack([c.branch, br])
+    )
     with pytest.raises(GridConfigError, match=r"2 bus\(es\).*\[40, 41\]"):
         build_grid(_base39(case=str(path2)))
     # an isolated bus (type 4) is allowed
@@ -277,8 +317,12 @@ def test_hvdc_larger_than_reserve_is_rejected(tmp_path):
     assert build_grid(_base39(hvdc=[{"name": "big", "bus": 8, "p_mw": 3000.0}])).hvdc[0].p_mw == 3000.0
     # two infeeds: each must fit in what the other leaves
     with pytest.raises(GridConfigError, match="'h_b'"):
-        build_grid(_base39(case=str(path), hvdc=[{"name": "h_a", "bus": 4, "p_mw": 100.0},
-                                                 {"name": "h_b", "bus": 8, "p_mw": 400.0}]))
+        build_grid(
+            _base39(
+                case=str(path),
+                hvdc=[{"name": "h_a", "bus": 4, "p_mw": 100.0}, {"name": "h_b", "bus": 8, "p_mw": 400.0}],
+            )
+        )
 
 
 # ---------------------------------------------------------------------------------------------- row order
@@ -304,10 +348,16 @@ def test_grid_arrays_follow_case_row_order(tmp_path):
     # betas follow the gen rows
     np.testing.assert_allclose(g.gen_beta_mw_per_hz, ref.gen_beta_mw_per_hz[pg])
     # the same physical tie-lines, flowgate and HVDC bus
-    ties = lambda grid: sorted((int(grid.case.branch[k, F_BUS]), int(grid.case.branch[k, T_BUS])) for k in grid.tie_branches)
+    ties = lambda grid: sorted(
+        (int(grid.case.branch[k, F_BUS]), int(grid.case.branch[k, T_BUS])) for k in grid.tie_branches
+    )
     assert ties(g) == ties(ref)
-    fg = lambda grid: sorted((int(grid.case.branch[k, F_BUS]), int(grid.case.branch[k, T_BUS]), int(s))
-                             for m in grid.monitored if m.kind == "flowgate" for k, s in zip(m.branches, m.signs))
+    fg = lambda grid: sorted(
+        (int(grid.case.branch[k, F_BUS]), int(grid.case.branch[k, T_BUS]), int(s))
+        for m in grid.monitored
+        if m.kind == "flowgate"
+        for k, s in zip(m.branches, m.signs)
+    )
     assert fg(g) == fg(ref)
     assert g.bus_numbers[g.hvdc[0].bus] == 8
     # plants per bus: the same generator buses

@@ -1,4 +1,5 @@
 """The package's layers import only the layers above them (README, "Layers")."""
+
 import ast
 from pathlib import Path
 
@@ -12,8 +13,11 @@ MODULES = {"errors"}  # layer 0 is one module (gridrl/errors.py), the rest are f
 def _imported_layers(path: Path) -> set[str]:
     found = set()
     for node in ast.walk(ast.parse(path.read_text())):
-        names = [a.name for a in node.names] if isinstance(node, ast.Import) else (
-            [node.module] if isinstance(node, ast.ImportFrom) and node.module and node.level == 0 else [])
+        names = (
+            [a.name for a in node.names]
+            if isinstance(node, ast.Import)
+            else ([node.module] if isinstance(node, ast.ImportFrom) and node.module and node.level == 0 else [])
+        )
         for name in names:
             parts = name.split(".")
             if parts[0] == "gridrl" and len(parts) > 1:

@@ -15,10 +15,10 @@ from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.objectives import SACLoss, SoftUpdate
 
 from gridrl.objectives import (
-    discounted_cost_limit,
     GradientLagrangeMultiplier,
     PIDLagrangeMultiplier,
     SACLagrangianLoss,
+    discounted_cost_limit,
 )
 
 OBS_DIM, ACTION_DIM, BATCH = 6, 3, 32
@@ -62,14 +62,10 @@ def make_qvalue(out_key="state_action_value"):
 
 
 def make_value():
-    return ValueOperator(
-        MLP(in_features=OBS_DIM, out_features=1, num_cells=[16]), in_keys=["observation"]
-    )
+    return ValueOperator(MLP(in_features=OBS_DIM, out_features=1, num_cells=[16]), in_keys=["observation"])
 
 
-def make_batch(
-    cost=None, *, seed=0, reward="reward", done="done", terminated="terminated", cost_key="cost"
-):
+def make_batch(cost=None, *, seed=0, reward="reward", done="done", terminated="terminated", cost_key="cost"):
     generator = torch.Generator().manual_seed(seed)
     if cost is None:
         cost = torch.rand(BATCH, 1, generator=generator)
@@ -123,11 +119,7 @@ def matching_sac_loss(ssac: SACLagrangianLoss, version: int) -> SACLoss:
 
 
 def named_grads(loss, prefix):
-    return {
-        name: param.grad
-        for name, param in loss.named_parameters()
-        if name.startswith(prefix)
-    }
+    return {name: param.grad for name, param in loss.named_parameters() if name.startswith(prefix)}
 
 
 def flat(params):
@@ -278,9 +270,7 @@ def test_cost_critic_td_target(version):
     torch.manual_seed(11)
     with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
         next_action = ssac.actor_network.get_dist(batch["next"]).rsample()
-        next_value = max_cost_qvalue(
-            ssac, batch["next"], next_action, ssac.target_cost_qvalue_network_params
-        )
+        next_value = max_cost_qvalue(ssac, batch["next"], next_action, ssac.target_cost_qvalue_network_params)
     not_terminated = (~batch["next", "terminated"]).float().squeeze(-1)
     target = batch["next", "cost"].squeeze(-1) + 0.9 * not_terminated * next_value
     expected = 0.0
@@ -307,8 +297,12 @@ def test_default_cost_critic_is_a_fresh_copy_and_custom_one_is_used():
 
     custom = make_qvalue(out_key="my_cost_value")
     ssac = SACLagrangianLoss(
-        make_actor(), make_qvalue(), cost_qvalue_network=custom,
-        num_cost_qvalue_nets=3, cost_limit=0.1, cost_horizon=10,
+        make_actor(),
+        make_qvalue(),
+        cost_qvalue_network=custom,
+        num_cost_qvalue_nets=3,
+        cost_limit=0.1,
+        cost_horizon=10,
     )
     ssac.set_keys(state_action_cost_value="my_cost_value")
     assert ssac.cost_qvalue_network is custom
@@ -382,9 +376,7 @@ def test_actor_loss_gradient_routing(version):
     cost_term_grads = named_grads(ssac, "actor_network_params")
     assert has_grad(cost_term_grads)
     for name, grad in actor_grads.items():
-        torch.testing.assert_close(
-            grad - actor_grads_no_cost[name], lagrange * cost_term_grads[name], msg=name
-        )
+        torch.testing.assert_close(grad - actor_grads_no_cost[name], lagrange * cost_term_grads[name], msg=name)
 
 
 @pytest.mark.parametrize("version", [1, 2])
@@ -476,9 +468,7 @@ def test_gradient_lambda_tracks_episode_costs_exactly():
 
 
 def test_pid_lambda_follows_episode_costs_and_only_in_training():
-    ssac = make_loss(
-        2, cost_estimate="episodes", lagrange_updater="pid", pid_kp=0.1, pid_ki=0.05, pid_kd=0.0
-    )
+    ssac = make_loss(2, cost_estimate="episodes", lagrange_updater="pid", pid_kp=0.1, pid_ki=0.05, pid_kd=0.0)
     limit = discounted_cost_limit(0.1, 100, 0.99)
     batch = make_batch()
     assert not list(ssac.lagrange_multiplier.parameters())
@@ -551,9 +541,7 @@ def test_set_keys_renamed_cost_reward_done():
     renamed = make_loss(2)
     renamed.set_keys(cost="my_cost", reward="my_reward", done="my_done", terminated="my_terminated")
     assert ("next", "my_cost") in renamed.in_keys and ("next", "cost") not in renamed.in_keys
-    renamed_batch = make_batch(
-        reward="my_reward", done="my_done", terminated="my_terminated", cost_key="my_cost"
-    )
+    renamed_batch = make_batch(reward="my_reward", done="my_done", terminated="my_terminated", cost_key="my_cost")
     assert ("next", "cost") not in renamed_batch.keys(True)
 
     torch.manual_seed(2)
@@ -584,8 +572,17 @@ def test_output_keys_and_reduction_none():
     ssac = make_loss(1)
     out = ssac(make_batch())
     expected = {
-        "loss_actor", "loss_qvalue", "loss_value", "loss_alpha", "alpha", "entropy",
-        "loss_cost_qvalue", "loss_lagrange", "lagrange", "cost_estimate", "cost_limit_discounted",
+        "loss_actor",
+        "loss_qvalue",
+        "loss_value",
+        "loss_alpha",
+        "alpha",
+        "entropy",
+        "loss_cost_qvalue",
+        "loss_lagrange",
+        "lagrange",
+        "cost_estimate",
+        "cost_limit_discounted",
     }
     assert set(out.keys()) == expected == set(ssac.out_keys)
     assert all(out[key].shape == () for key in expected)
@@ -615,9 +612,7 @@ def test_loss_state_dict_restores_lagrange_and_episode_costs():
     assert restored.lagrange.item() == pytest.approx(ssac.lagrange.item())
     assert restored.lagrange.item() > 0
     assert restored.episode_cost_mean.item() == pytest.approx(35.0)
-    assert restored.lagrange_multiplier.integral.item() == pytest.approx(
-        ssac.lagrange_multiplier.integral.item()
-    )
+    assert restored.lagrange_multiplier.integral.item() == pytest.approx(ssac.lagrange_multiplier.integral.item())
 
 
 def test_invalid_arguments():
@@ -655,10 +650,24 @@ def test_plain_sac_never_moves_lambda_whatever_the_updater(updater):
 
     from gridrl.training.builders import make_loss as make_training_loss
 
-    algo = OmegaConf.create({"hidden": [16], "activation": "relu", "cost_limit": 0.0, "alpha": 0.1, "fixed_alpha": True,
-                             "target_entropy": "auto", "lagrange_init": 1.0, "lagrange_updater": updater,
-                             "lagrange_lr": 0.5, "cost_estimate": "critic", "value_network": False, "gamma": 0.99,
-                             "tau": 0.1, "safe": False})
+    algo = OmegaConf.create(
+        {
+            "hidden": [16],
+            "activation": "relu",
+            "cost_limit": 0.0,
+            "alpha": 0.1,
+            "fixed_alpha": True,
+            "target_entropy": "auto",
+            "lagrange_init": 1.0,
+            "lagrange_updater": updater,
+            "lagrange_lr": 0.5,
+            "cost_estimate": "critic",
+            "value_network": False,
+            "gamma": 0.99,
+            "tau": 0.1,
+            "safe": False,
+        }
+    )
     _, loss, _ = make_training_loss(algo, OBS_DIM, ACTION_DIM, horizon=1)
     optim = torch.optim.Adam(loss.optimizer_param_groups(), lr=0.1)
     for step in range(20):

@@ -1,5 +1,6 @@
 """Operational safety of decisions: what the decider accepts, what it may execute, and that a decision
 marked feasible is feasible (converged, frequency recovered, no overflow, every unit within its limits)."""
+
 from types import SimpleNamespace
 
 import numpy as np
@@ -16,7 +17,7 @@ from gridrl.scenarios.oracle import RedispatchOracle
 from gridrl.training.builders import make_actor, normalizers
 
 HIDDEN = [32, 32]
-FIELDS = ("gen_setpoint_mw", "load_p_mw", "load_q_mvar", "hvdc_post_mw", "branch_outage")
+FIELDS = ("gen_setpoint_mw", "load_p_mw", "load_q_mvar", "hvdc_p_mw", "branch_outage")
 
 
 def _actor(grid, seed: int, obs_size: int | None = None, n_actions: int | None = None):
@@ -29,7 +30,9 @@ def _actor(grid, seed: int, obs_size: int | None = None, n_actions: int | None =
 
 
 def _policy(grid, seed: int, obs_size: int | None = None, n_actions: int | None = None):
-    return deterministic_policy(_actor(grid, seed, obs_size, n_actions), grid.n_plant if n_actions is None else n_actions)
+    return deterministic_policy(
+        _actor(grid, seed, obs_size, n_actions), grid.n_plant if n_actions is None else n_actions
+    )
 
 
 class Constant(nn.Module):
@@ -85,8 +88,11 @@ def test_snapshot_with_setpoints_outside_unit_limits_is_refused(grid, data):
     for value in (1.03 * p_max, 2.0 * p_max, -10.0):
         row = _row(data, 0)
         row["gen_setpoint_mw"][u] = value
-        with pytest.raises(SnapshotError, match=rf"gen_setpoint_mw is outside \[Pmin, Pmax\].* at rows \[{u}\] "
-                                                rf"\(values \[{value:.6g}") as err:
+        with pytest.raises(
+            SnapshotError,
+            match=rf"gen_setpoint_mw is outside \[Pmin, Pmax\].* at rows \[{u}\] "
+            rf"\(values \[{value:.6g}",
+        ) as err:
             Snapshot.from_mapping(row).validate(grid)
         assert "\n" not in str(err.value) and f"{p_max:g}" in str(err.value)
     row = _row(data, 0)
@@ -98,9 +104,16 @@ def test_snapshot_with_setpoints_outside_unit_limits_is_refused(grid, data):
     # an out-of-service unit must be at 0
     on = grid.gen_in_service.copy()
     on[u] = False
-    view = SimpleNamespace(name=grid.name, n_gen=grid.n_gen, n_load=grid.n_load, hvdc=grid.hvdc, n_branch=grid.n_branch,
-                           gen_in_service=on, gen_p_min_mw=np.where(on, grid.gen_p_min_mw, 0.0),
-                           gen_p_max_mw=np.where(on, grid.gen_p_max_mw, 0.0))
+    view = SimpleNamespace(
+        name=grid.name,
+        n_gen=grid.n_gen,
+        n_load=grid.n_load,
+        hvdc=grid.hvdc,
+        n_branch=grid.n_branch,
+        gen_in_service=on,
+        gen_p_min_mw=np.where(on, grid.gen_p_min_mw, 0.0),
+        gen_p_max_mw=np.where(on, grid.gen_p_max_mw, 0.0),
+    )
     row = _row(data, 0)
     with pytest.raises(SnapshotError, match=rf"nonzero for out-of-service units.* rows \[{u}\]"):
         Snapshot.from_mapping(row).validate(view)
@@ -117,8 +130,13 @@ def test_snapshot_types_and_outage_rows_are_checked_not_coerced(problem, data):
         snap = Snapshot.from_mapping({**row, "branch_outage": lossless})
         snap.validate(grid)
         assert snap.branch_outage == 2 and type(snap.branch_outage) is int
-    for bad, message in ((True, "is a bool"), (np.bool_(False), "is a bool"), (float("nan"), "not an integer"),
-                         ("3", "dtype"), ([1, 2], "one branch row")):
+    for bad, message in (
+        (True, "is a bool"),
+        (np.bool_(False), "is a bool"),
+        (float("nan"), "not an integer"),
+        ("3", "dtype"),
+        ([1, 2], "one branch row"),
+    ):
         with pytest.raises(SnapshotError, match=message):
             Snapshot.from_mapping({**row, "branch_outage": bad})
     with pytest.raises(SnapshotError, match=r"branch_outage=1000000 is not a branch row"):
@@ -134,8 +152,10 @@ def test_snapshot_types_and_outage_rows_are_checked_not_coerced(problem, data):
     # lists are accepted (converted losslessly) and decided on like arrays
     as_lists = {k: (v.tolist() if k != "branch_outage" else int(v)) for k, v in row.items()}
     snap = Snapshot.from_mapping(as_lists)
-    assert all(isinstance(getattr(snap, k), np.ndarray) and getattr(snap, k).dtype == np.float64
-               for k in ("gen_setpoint_mw", "load_p_mw", "load_q_mvar", "hvdc_mw"))
+    assert all(
+        isinstance(getattr(snap, k), np.ndarray) and getattr(snap, k).dtype == np.float64
+        for k in ("gen_setpoint_mw", "load_p_mw", "load_q_mvar", "hvdc_p_mw")
+    )
     assert np.array_equal(snap.gen_setpoint_mw, row["gen_setpoint_mw"])
     decider = EnsembleDecider(problem, [_policy(grid, 0)], fallback="benchmark")
     a, b = decider.decide(as_lists), decider.decide(row)
@@ -163,8 +183,12 @@ def test_solved_requires_the_units_within_their_limits(problem):
     assert res.converged[0] and problem.frequency_ok(res)[0] and problem.overflow_count(res)[0] == 0
     assert problem.solved(res, setpoint)[0]
     u = _big_unit(grid)
-    for value, ok in ((1.03 * grid.gen_p_max_mw[u], False), (grid.gen_p_max_mw[u] + 1e-5, False),
-                      (grid.gen_p_max_mw[u] + 1e-7, True), (grid.gen_p_min_mw[u] - 1e-5, False)):
+    for value, ok in (
+        (1.03 * grid.gen_p_max_mw[u], False),
+        (grid.gen_p_max_mw[u] + 1e-5, False),
+        (grid.gen_p_max_mw[u] + 1e-7, True),
+        (grid.gen_p_min_mw[u] - 1e-5, False),
+    ):
         changed = setpoint.copy()
         changed[0, u] = value
         assert problem.solved(res, changed)[0] == ok and problem.units_within_limits(changed)[0] == ok
@@ -177,7 +201,8 @@ def test_solved_requires_the_units_within_their_limits(problem):
 def test_non_finite_action_is_refused_and_never_executed(problem, data, monkeypatch):
     grid = problem.grid
     ok = (data["benchmark", "overflow_count"].numpy() == 0) & (
-        np.abs(data["benchmark", "freq_dev_hz"].numpy()) <= problem.freq_tolerance_hz)
+        np.abs(data["benchmark", "freq_dev_hz"].numpy()) <= problem.freq_tolerance_hz
+    )
     i = int(np.flatnonzero(ok)[0])
     snap = Snapshot.from_mapping(_row(data, i))
     post = problem.solve(snap.inputs())
@@ -188,11 +213,14 @@ def test_non_finite_action_is_refused_and_never_executed(problem, data, monkeypa
     obs = torch.as_tensor(observation_vector(problem, post), dtype=torch.float32)
     with torch.no_grad():
         zeroed = np.nan_to_num(broken(obs).numpy().astype(np.float64), nan=0.0)
-    what_zeroing_would_run, _ = apply_redispatch(problem, np.clip(zeroed, -1, 1), snap.gen_setpoint_mw[None],
-                                                 snap.load_p_mw[None], np.zeros((1, grid.n_load)))
+    what_zeroing_would_run, _ = apply_redispatch(
+        problem, np.clip(zeroed, -1, 1), snap.gen_setpoint_mw[None], snap.load_p_mw[None], np.zeros((1, grid.n_load))
+    )
     solved_setpoints = []
     solve = problem.solve
-    monkeypatch.setattr(problem, "solve", lambda inputs: solved_setpoints.append(inputs.gen_p_mw.copy()) or solve(inputs))
+    monkeypatch.setattr(
+        problem, "solve", lambda inputs: solved_setpoints.append(inputs.gen_p_mw.copy()) or solve(inputs)
+    )
 
     decision = EnsembleDecider(problem, [broken, benchmark_agent], fallback="benchmark").decide(snap)
     assert decision.source == "agent 1" and decision.feasible
@@ -201,15 +229,19 @@ def test_non_finite_action_is_refused_and_never_executed(problem, data, monkeypa
     assert decision.candidates[0]["refused"] and not decision.candidates[0]["feasible"]
     assert decision.candidates[0]["overflow_count"] is None and not decision.candidates[1]["refused"]
 
-    alone = EnsembleDecider(problem, [NonFiniteOnRealStates(_policy(grid, 1), rows=[2], value=float("inf"))],
-                            fallback="benchmark").decide(snap)
+    alone = EnsembleDecider(
+        problem, [NonFiniteOnRealStates(_policy(grid, 1), rows=[2], value=float("inf"))], fallback="benchmark"
+    ).decide(snap)
     assert alone.source == "benchmark" and alone.action is None
     assert "no agent action passed validation" in alone.reason
     assert "agent 0 proposed a non-finite action (inf at action rows [2])" in alone.reason
-    assert np.allclose(alone.gen_setpoint_mw, problem.benchmark_setpoints(snap.gen_setpoint_mw[None],
-                                                                          post.primary_response_mw)[0])
+    assert np.allclose(
+        alone.gen_setpoint_mw, problem.benchmark_setpoints(snap.gen_setpoint_mw[None], post.primary_response_mw)[0]
+    )
     # the zeroed proposal was never even validated, let alone returned
-    assert solved_setpoints and not any(np.allclose(s, what_zeroing_would_run[0]) for rows in solved_setpoints for s in rows)
+    assert solved_setpoints and not any(
+        np.allclose(s, what_zeroing_would_run[0]) for rows in solved_setpoints for s in rows
+    )
     assert not np.allclose(decision.gen_setpoint_mw, what_zeroing_would_run[0])
 
 
@@ -218,7 +250,9 @@ def test_policy_of_another_layout_is_refused_when_the_decider_is_built(problem, 
     n_obs, n_act = observation_size(grid), grid.n_plant
     good = _policy(grid, 0)
     assert good.obs_size == n_obs and good.meta == {}
-    with pytest.raises(CheckpointMismatchError, match=rf"agent 1\b.*observation size {n_obs + 5}.*observation size {n_obs}"):
+    with pytest.raises(
+        CheckpointMismatchError, match=rf"agent 1\b.*observation size {n_obs + 5}.*observation size {n_obs}"
+    ):
         EnsembleDecider(problem, [good, _policy(grid, 1, obs_size=n_obs + 5)])
     # no attributes to compare: the probe finds it
     bare = _policy(grid, 1, obs_size=n_obs + 5)
@@ -230,9 +264,19 @@ def test_policy_of_another_layout_is_refused_when_the_decider_is_built(problem, 
     with pytest.raises(CheckpointMismatchError, match=r"agent 0\b.*non-finite"):
         EnsembleDecider(problem, [Constant(np.full(n_act, np.nan))])
     # a loaded policy carries its file's meta and observation size, a quantised copy too, and both are checked
-    meta = {"grid": grid.name, "fingerprint": grid_fingerprint(problem), "obs_size": n_obs, "n_actions": n_act,
-            "algo": "ssac", "seed": 3}
-    state = {"meta": meta, "config": {"algo": {"hidden": HIDDEN, "activation": "relu"}}, "actor": _actor(grid, 3).state_dict()}
+    meta = {
+        "grid": grid.name,
+        "fingerprint": grid_fingerprint(problem),
+        "obs_size": n_obs,
+        "n_actions": n_act,
+        "algo": "ssac",
+        "seed": 3,
+    }
+    state = {
+        "meta": meta,
+        "config": {"algo": {"hidden": HIDDEN, "activation": "relu"}},
+        "actor": _actor(grid, 3).state_dict(),
+    }
     loaded, _ = policy_from_state(state, tmp_path / "policy.pt", problem)
     quantized = quantize_policy(loaded)
     for policy in (loaded, quantized):
@@ -267,8 +311,12 @@ def test_every_feasible_decision_is_feasible_on_an_independent_power_flow(proble
                 decision = decider._fallback(snap, problem.solve(snap.inputs()), "")
                 assert decision.source == fallback or decision.source == "benchmark"
             check = problem.solve(snap.inputs(decision.gen_setpoint_mw[None], decision.shed_mw[None]))
-            executed_ok = bool(check.converged[0] and abs(check.freq_dev_hz[0]) <= problem.freq_tolerance_hz
-                               and problem.overflow_count(check)[0] == 0 and _within_limits(grid, decision.gen_setpoint_mw))
+            executed_ok = bool(
+                check.converged[0]
+                and abs(check.freq_dev_hz[0]) <= problem.freq_tolerance_hz
+                and problem.overflow_count(check)[0] == 0
+                and _within_limits(grid, decision.gen_setpoint_mw)
+            )
             assert executed_ok == decision.feasible, (fallback, decision.source, decision.reason)
             if decision.feasible:
                 feasible += k < n_data

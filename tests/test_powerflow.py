@@ -6,6 +6,7 @@
   frequency deviation = -response / beta.
 * Batches equal row-by-row solves; diverged rows are flagged and finite; bad inputs are rejected.
 """
+
 from __future__ import annotations
 
 import warnings
@@ -18,7 +19,20 @@ from scipy.sparse.csgraph import connected_components
 
 from gridrl.grid import available_grids, build_grid, load_grid, read_matpower
 from gridrl.grid.matpower import (
-    BR_STATUS, BUS_I, BUS_TYPE, F_BUS, GEN_STATUS, GS, PD, PG, QD, SHIFT, T_BUS, TAP, VA, VM,
+    BR_STATUS,
+    BUS_I,
+    BUS_TYPE,
+    F_BUS,
+    GEN_STATUS,
+    GS,
+    PD,
+    PG,
+    QD,
+    SHIFT,
+    T_BUS,
+    TAP,
+    VA,
+    VM,
 )
 from gridrl.powerflow import PowerFlowEngine, PowerFlowInputs, PowerFlowResult
 from tests.conftest import write_case
@@ -48,9 +62,14 @@ def _one_area_grid(case: str | Path, name: str = "x"):
     """A grid for a case with no tie-lines (or whatever its areas give): monitor one branch."""
     c = read_matpower(case if Path(case).is_file() else DATA / case)
     f, t = int(c.branch[0, F_BUS]), int(c.branch[0, T_BUS])
-    return build_grid({"name": name, "case": str(case),
-                       "monitored": {"ties": "none", "flowgates": [{"name": "f", "branches": [[f, t]]}]}},
-                      require_hvdc=False)
+    return build_grid(
+        {
+            "name": name,
+            "case": str(case),
+            "monitored": {"ties": "none", "flowgates": [{"name": "f", "branches": [[f, t]]}]},
+        },
+        require_hvdc=False,
+    )
 
 
 def pypower_solve(grid, inputs: PowerFlowInputs, row: int) -> dict:
@@ -155,12 +174,19 @@ def ieee39():
 def ieee39_two_infeeds():
     """case39 with a fixed HVDC set-up of this file's own (the bundled overlay may be retuned):
     two 312.5 MW two-pole infeeds at buses 4 and 8."""
-    return build_grid({
-        "name": "ieee39_test", "case": "case39.m", "droop_pu": 0.05, "load_damping": 1.0,
-        "hvdc": [{"name": "hvdc_bus4", "bus": 4, "p_mw": 312.5, "poles": 2},
-                 {"name": "hvdc_bus8", "bus": 8, "p_mw": 312.5, "poles": 2}],
-        "monitored": {"ties": "all", "flowgates": [{"name": "into_area_1", "into_area": 1}]},
-    })
+    return build_grid(
+        {
+            "name": "ieee39_test",
+            "case": "case39.m",
+            "droop_pu": 0.05,
+            "load_damping": 1.0,
+            "hvdc": [
+                {"name": "hvdc_bus4", "bus": 4, "p_mw": 312.5, "poles": 2},
+                {"name": "hvdc_bus8", "bus": 8, "p_mw": 312.5, "poles": 2},
+            ],
+            "monitored": {"ties": "all", "flowgates": [{"name": "into_area_1", "into_area": 1}]},
+        }
+    )
 
 
 @pytest.fixture(scope="module")
@@ -182,7 +208,8 @@ def activsg2000():
 
 # this file's own set-ups, then every bundled overlay (gridrl/conf/grid/*.yaml) as it stands
 CROSS_CHECK_GRIDS = ["ieee39_two_infeeds", "pglib118", "matpower118", "activsg2000"] + [
-    f"bundled:{name}" for name in available_grids()]
+    f"bundled:{name}" for name in available_grids()
+]
 
 
 def _cross_check_grid(grid_name: str, request):
@@ -248,8 +275,9 @@ def test_shuffled_row_order_matches_pypower_and_the_unshuffled_case(ieee39, tmp_
     case = ieee39.case
     rng = np.random.default_rng(7)
     pb, pg, pbr = (rng.permutation(n) for n in (ieee39.n_bus, ieee39.n_gen, ieee39.n_branch))
-    shuffled = _one_area_grid(write_case(tmp_path / "shuffled39.m", case.base_mva,
-                                         case.bus[pb], case.gen[pg], case.branch[pbr]))
+    shuffled = _one_area_grid(
+        write_case(tmp_path / "shuffled39.m", case.base_mva, case.bus[pb], case.gen[pg], case.branch[pbr])
+    )
     engine = PowerFlowEngine(shuffled, primary_response=False)
     inputs = engine.case_inputs(1)
     result = engine.solve(inputs)
@@ -319,8 +347,7 @@ def test_primary_response_power_balance_and_shares(ieee39_two_infeeds):
         per_beta = increase[row, on] / beta_gen[on]
         np.testing.assert_allclose(per_beta, per_beta.mean(), rtol=1e-6)
         np.testing.assert_allclose(increase[row, on], -beta_gen[on] * r.freq_dev_hz[row], rtol=1e-6)
-        np.testing.assert_allclose(increase[row].sum(), r.primary_response_mw[row] * beta_gen.sum() / beta,
-                                   rtol=1e-9)
+        np.testing.assert_allclose(increase[row].sum(), r.primary_response_mw[row] * beta_gen.sum() / beta, rtol=1e-9)
 
 
 def test_bus_injections_sum_to_losses_plus_shunt_consumption(ieee39_two_infeeds, tmp_path):
@@ -330,11 +357,14 @@ def test_bus_injections_sum_to_losses_plus_shunt_consumption(ieee39_two_infeeds,
     bus = case.bus.copy()
     bus[[2, 10, 20], GS] = [15.0, -5.0, 30.0]  # case39 has no shunt conductance: add some
     bus[[5, 25], 5] = [40.0, -20.0]  # and some susceptance (BS)
-    data = {"name": "ieee39_shunts", "case": str(write_case(tmp_path / "shunt39.m", case.base_mva, bus,
-                                                            case.gen, case.branch)),
-            "hvdc": [{"name": h.name, "bus": int(case.bus[h.bus, BUS_I]), "p_mw": h.p_mw, "poles": h.poles}
-                     for h in ieee39.hvdc],
-            "monitored": {"ties": "all"}}
+    data = {
+        "name": "ieee39_shunts",
+        "case": str(write_case(tmp_path / "shunt39.m", case.base_mva, bus, case.gen, case.branch)),
+        "hvdc": [
+            {"name": h.name, "bus": int(case.bus[h.bus, BUS_I]), "p_mw": h.p_mw, "poles": h.poles} for h in ieee39.hvdc
+        ],
+        "monitored": {"ties": "all"},
+    }
     grid = build_grid(data)
     for primary in (False, True):
         engine = PowerFlowEngine(grid, primary_response=primary)
@@ -352,8 +382,9 @@ def test_bus_injections_sum_to_losses_plus_shunt_consumption(ieee39_two_infeeds,
         for k, h in enumerate(grid.hvdc):
             expected[:, h.bus] += inputs.hvdc_p_mw[:, k]
         if primary:
-            expected[:, grid.load_bus] += (r.primary_response_mw[:, None] * grid.load_beta_mw_per_hz[None]
-                                           / engine.beta_mw_per_hz)
+            expected[:, grid.load_bus] += (
+                r.primary_response_mw[:, None] * grid.load_beta_mw_per_hz[None] / engine.beta_mw_per_hz
+            )
         np.testing.assert_allclose(r.bus_p_inj_mw, expected, atol=1e-6)
         expected_q = np.zeros((2, grid.n_bus))
         np.add.at(expected_q, (slice(None), grid.gen_bus), r.gen_q_mvar)
@@ -376,8 +407,9 @@ def test_bundled_ieee39_blocks_obey_the_balance(ieee39):
     inputs.hvdc_p_mw -= lost
     r = engine.solve(inputs)
     assert r.converged.all()
-    np.testing.assert_allclose(r.primary_response_mw - r.primary_response_mw[0],
-                               lost.sum(1) + r.loss_mw - r.loss_mw[0], atol=1e-6)
+    np.testing.assert_allclose(
+        r.primary_response_mw - r.primary_response_mw[0], lost.sum(1) + r.loss_mw - r.loss_mw[0], atol=1e-6
+    )
     assert np.all(r.freq_dev_hz[1:] < r.freq_dev_hz[0])
     np.testing.assert_allclose(r.freq_dev_hz, -r.primary_response_mw / engine.beta_mw_per_hz, rtol=1e-12)
 
@@ -468,8 +500,11 @@ def test_diverged_power_flow_is_flagged_and_finite(ieee39, primary):
     assert r.bus_vm_pu[0].min() > 0.9 and r.bus_vm_pu[2].min() > 0.9
     only = engine.solve(inputs.rows(slice(1, 2)))
     assert not only.converged[0]
-    assert all(np.all(np.isfinite(getattr(only, n))) for n in PowerFlowResult.__dataclass_fields__
-               if getattr(only, n).dtype.kind == "f")
+    assert all(
+        np.all(np.isfinite(getattr(only, n)))
+        for n in PowerFlowResult.__dataclass_fields__
+        if getattr(only, n).dtype.kind == "f"
+    )
 
 
 def test_islanding_outage_is_flagged_not_raised(ieee39):

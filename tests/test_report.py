@@ -1,4 +1,5 @@
 """The evaluation report: agents evaluated on the test split, baselines, tables, JSON and figures."""
+
 import json
 
 import numpy as np
@@ -13,7 +14,9 @@ def test_report_for_two_seeds_and_plain_sac(tmp_path):
     runs = tmp_path / "multirun"
     results = {}
     for algo, seed in (("ssac", 1), ("ssac", 2), ("sac", 1)):
-        results[(algo, seed)] = train(train_cfg(tmp_path, f"seed={seed}", f"algo={algo}", *common), runs / algo / f"seed{seed}")
+        results[(algo, seed)] = train(
+            train_cfg(tmp_path, f"seed={seed}", f"algo={algo}", *common), runs / algo / f"seed{seed}"
+        )
     out = tmp_path / "report"
     report = make_report([runs], out, command="pytest")
     for name in ("report.md", "report.json", "agents.csv", "training_curves.csv", *report["figures"]):

@@ -1,5 +1,6 @@
 """Checkpoints: a killed run resumes to the same numbers as an uninterrupted one, bit for bit; files
 that are not plain tensors and data, or are truncated, are refused by path before any work."""
+
 import csv
 import json
 
@@ -11,8 +12,14 @@ from gridrl.training import loop
 from gridrl.training.checkpoint import CheckpointError, read_checkpoint
 from tests.conftest import train_cfg
 
-RUN = ("seed=5", "collector.total_frames=1536", "eval.every_frames=512", "collector.init_random_frames=128",
-       "eval.n_snapshots=40", "dataset.n_test=40")
+RUN = (
+    "seed=5",
+    "collector.total_frames=1536",
+    "eval.every_frames=512",
+    "collector.init_random_frames=128",
+    "eval.n_snapshots=40",
+    "dataset.n_test=40",
+)
 
 
 class Killed(Exception):

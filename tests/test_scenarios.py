@@ -10,6 +10,7 @@
   sensitivities match finite differences.
 * A diverged power flow is recorded with its flag, not dropped.
 """
+
 from __future__ import annotations
 
 import json
@@ -23,7 +24,12 @@ import torch
 
 from gridrl.powerflow import PowerFlowEngine, PowerFlowInputs
 from gridrl.scenarios.dataset import (
-    DatasetConfig, batch_to_tensordict, generate_snapshots, load_dataset, make_dataset, overflow_table,
+    DatasetConfig,
+    batch_to_tensordict,
+    generate_snapshots,
+    load_dataset,
+    make_dataset,
+    overflow_table,
     save_dataset,
 )
 from gridrl.scenarios.oracle import RedispatchOracle, admittance_matrix, loss_sensitivities
@@ -150,8 +156,9 @@ def test_load_factors_within_scenario_range(grid, problem, batch):
     assert factor_p.min() >= 0.9 and factor_p.max() <= 1.1
     assert factor_q.min() >= 0.9 and factor_q.max() <= 1.1
     both = nz_p & nz_q  # P and Q of one load share one factor
-    np.testing.assert_allclose(batch.load_p_mw[:, both] / nominal_p[both],
-                               batch.load_q_mvar[:, both] / nominal_q[both], rtol=1e-12)
+    np.testing.assert_allclose(
+        batch.load_p_mw[:, both] / nominal_p[both], batch.load_q_mvar[:, both] / nominal_q[both], rtol=1e-12
+    )
     assert factor_p.max() - factor_p.min() > 0.15  # the range is used, not a constant
 
 
@@ -163,7 +170,7 @@ def test_lost_mw_per_pole(grid, batch):
     assert mono.any() and bi.any() and (mono | bi).all()
     np.testing.assert_allclose(batch.lost_mw[mono], hvdc.p_mw / hvdc.poles)
     np.testing.assert_allclose(batch.lost_mw[bi], hvdc.p_mw)
-    np.testing.assert_allclose(batch.hvdc_pre_mw[:, 0] - batch.hvdc_post_mw[:, 0], batch.lost_mw)
+    np.testing.assert_allclose(batch.pre_hvdc_p_mw[:, 0] - batch.hvdc_p_mw[:, 0], batch.lost_mw)
 
 
 def test_primary_response_covers_lost_power(batch):
@@ -200,8 +207,10 @@ def test_paper_premise_default_overlay(premise_data):
     feasible = int(premise_data["oracle", "feasible"].sum())
     oracle_loss = float(premise_data["oracle", "loss_mw"].mean())
     bench_loss = float(premise_data["benchmark", "loss_mw"].mean())
-    figures = (f"benchmark broken {bench_broken}/{n}, pre broken {pre_broken}/{n}, oracle feasible {feasible}/{n}, "
-               f"mean losses oracle {oracle_loss:.2f} MW vs benchmark {bench_loss:.2f} MW")
+    figures = (
+        f"benchmark broken {bench_broken}/{n}, pre broken {pre_broken}/{n}, oracle feasible {feasible}/{n}, "
+        f"mean losses oracle {oracle_loss:.2f} MW vs benchmark {bench_loss:.2f} MW"
+    )
     assert bench_broken >= 0.90 * n, figures
     assert pre_broken <= 0.01 * n, figures
     assert feasible >= 0.95 * n, figures
@@ -217,10 +226,15 @@ def test_oracle_state_is_truly_feasible(problem, oracle, batch):
         if not result.feasible:
             continue
         checked += 1
-        again = problem.solve(PowerFlowInputs(
-            load_p_mw=(batch.load_p_mw[i] - result.shed_mw)[None], load_q_mvar=batch.load_q_mvar[i:i + 1],
-            gen_p_mw=result.gen_setpoint_mw[None], hvdc_p_mw=batch.hvdc_post_mw[i:i + 1],
-            branch_outage=batch.branch_outage[i:i + 1]))
+        again = problem.solve(
+            PowerFlowInputs(
+                load_p_mw=(batch.load_p_mw[i] - result.shed_mw)[None],
+                load_q_mvar=batch.load_q_mvar[i : i + 1],
+                gen_p_mw=result.gen_setpoint_mw[None],
+                hvdc_p_mw=batch.hvdc_p_mw[i : i + 1],
+                branch_outage=batch.branch_outage[i : i + 1],
+            )
+        )
         assert again.converged[0]
         assert problem.overflow_count(again)[0] == 0
         assert abs(again.freq_dev_hz[0]) <= problem.freq_tolerance_hz
@@ -241,10 +255,15 @@ def test_loss_sensitivities_match_finite_differences(grid, problem):
     lf = loss_sensitivities(problem, base, admittance_matrix(problem))
     n = grid.n_gen
     rep = lambda a: np.repeat(a, n, axis=0)
-    bumped = engine.solve(PowerFlowInputs(
-        load_p_mw=rep(base_in.load_p_mw), load_q_mvar=rep(base_in.load_q_mvar),
-        gen_p_mw=rep(base_in.gen_p_mw) + np.eye(n), hvdc_p_mw=rep(base_in.hvdc_p_mw),
-        branch_outage=np.full(n, -1, dtype=np.int64)))
+    bumped = engine.solve(
+        PowerFlowInputs(
+            load_p_mw=rep(base_in.load_p_mw),
+            load_q_mvar=rep(base_in.load_q_mvar),
+            gen_p_mw=rep(base_in.gen_p_mw) + np.eye(n),
+            hvdc_p_mw=rep(base_in.hvdc_p_mw),
+            branch_outage=np.full(n, -1, dtype=np.int64),
+        )
+    )
     assert bumped.converged.all()
     fd = bumped.loss_mw - base.loss_mw[0]  # MW of losses per +1 MW at each generator bus
     np.testing.assert_allclose(lf[grid.gen_bus], fd, atol=5e-4)
@@ -255,7 +274,10 @@ def test_loss_sensitivities_match_finite_differences(grid, problem):
 def test_overflow_table(small_dataset):
     train, _, _ = small_dataset
     n = train.batch_size[0]
-    rows = {"Benchmark": train["benchmark", "overflow_count"].numpy(), "Oracle": train["oracle", "overflow_count"].numpy()}
+    rows = {
+        "Benchmark": train["benchmark", "overflow_count"].numpy(),
+        "Oracle": train["oracle", "overflow_count"].numpy(),
+    }
     table = overflow_table(rows)
     lines = table.splitlines()
     assert "overflow" in lines[0].lower()
@@ -274,8 +296,13 @@ def test_bad_config_fails_before_work():
 
 
 def test_recipe_rejects_unknown_key(tmp_path):
-    proc = subprocess.run([sys.executable, str(REPO / "recipes" / "make_dataset.py"), "not_a_key=1"],
-                          cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        [sys.executable, str(REPO / "recipes" / "make_dataset.py"), "not_a_key=1"],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert proc.returncode != 0
     message = proc.stdout + proc.stderr
     assert "Could not override 'not_a_key'" in message, message[-2000:]

@@ -4,16 +4,17 @@ import pytest
 import torch
 from tensordict.nn import TensorDictModule
 
-from gridrl.training.evaluation import evaluate_policy
 from gridrl.training.checkpoint import CheckpointMismatchError, check_layout, read_checkpoint
+from gridrl.training.evaluation import evaluate_policy
 from gridrl.training.loop import train
 from tests.conftest import train_cfg as _cfg
 
 
 class _RandomPolicy(TensorDictModule):
     def __init__(self, n_actions):
-        super().__init__(lambda obs: torch.rand(obs.shape[:-1] + (n_actions,)) * 2 - 1,
-                         in_keys=["observation"], out_keys=["action"])
+        super().__init__(
+            lambda obs: torch.rand(obs.shape[:-1] + (n_actions,)) * 2 - 1, in_keys=["observation"], out_keys=["action"]
+        )
 
 
 def test_short_training_beats_random_policy(tmp_path):
@@ -36,8 +37,14 @@ def test_short_training_beats_random_policy(tmp_path):
     # a checkpoint from another grid layout is refused with a clear error
     ckpt = tmp_path / "run" / "checkpoint.pt"
     with pytest.raises(CheckpointMismatchError, match="fingerprint"):
-        check_layout(ckpt, read_checkpoint(ckpt)["meta"], fingerprint="other", obs_size=160, n_actions=n_actions,
-                     target="this run")
+        check_layout(
+            ckpt,
+            read_checkpoint(ckpt)["meta"],
+            fingerprint="other",
+            obs_size=160,
+            n_actions=n_actions,
+            target="this run",
+        )
 
     # a killed run resumes where it stopped: more frames continue from the checkpoint
     cfg2 = _cfg(tmp_path, "seed=3", "collector.total_frames=2560")

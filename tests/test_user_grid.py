@@ -1,5 +1,6 @@
 """A user's own grid (a MATPOWER case plus an overlay in any folder) through load_grid, the env,
 gymnasium and the three recipes; the bundled grids from an installed wheel, outside the checkout."""
+
 import shutil
 import subprocess
 import sys
@@ -62,21 +63,46 @@ def test_bare_case_without_hvdc_says_what_the_overlay_must_add(tmp_path):
 
 
 def _recipe(script: str, cwd: Path, *overrides: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, str(ROOT / "recipes" / script), *overrides], cwd=cwd, capture_output=True,
-                          text=True, timeout=600)
+    return subprocess.run(
+        [sys.executable, str(ROOT / "recipes" / script), *overrides],
+        cwd=cwd,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
 
 
 def test_recipes_run_on_a_user_grid_from_a_config_dir(user_dir, tmp_path):
     work = tmp_path / "work"
     work.mkdir()
-    made = _recipe("make_dataset.py", work, "--config-dir", str(user_dir), "grid=my_grid", "n_snapshots=30",
-                   "test_size=10", f"out_dir={work}/ds")
+    made = _recipe(
+        "make_dataset.py",
+        work,
+        "--config-dir",
+        str(user_dir),
+        "grid=my_grid",
+        "n_snapshots=30",
+        "test_size=10",
+        f"out_dir={work}/ds",
+    )
     assert made.returncode == 0, made.stderr[-3000:]
     assert "my_grid: 39 buses" in made.stdout and (work / "ds" / "meta.json").is_file()
-    trained = _recipe("train.py", work, "--config-dir", str(user_dir), "grid=my_grid", f"dataset.path={work}/ds",
-                      "algo.hidden=[16]", "algo.normalize_observation=64", "collector.total_frames=128",
-                      "collector.init_random_frames=64", "eval.every_frames=128", "optim.batch_size=32",
-                      "progress=false", f"hydra.run.dir={work}/run")
+    trained = _recipe(
+        "train.py",
+        work,
+        "--config-dir",
+        str(user_dir),
+        "grid=my_grid",
+        f"dataset.path={work}/ds",
+        "algo.hidden=[16]",
+        "algo.normalize_observation=64",
+        "collector.total_frames=128",
+        "collector.init_random_frames=64",
+        "eval.every_frames=128",
+        "optim.batch_size=32",
+        "progress=false",
+        f"hydra.run.dir={work}/run",
+    )
     assert trained.returncode == 0, trained.stderr[-3000:]
     assert "| ssac seed 8 | 10 |" in trained.stdout and (work / "run" / "policy.pt").is_file()
     report = _recipe("evaluate.py", work, f"runs=[{work}/run]", f"out={work}/report", "ensemble=false")
@@ -92,26 +118,40 @@ def test_installed_wheel_ships_every_bundled_grid(tmp_path):
     for name in ("pyproject.toml", "README.md"):
         shutil.copy(ROOT / name, source / name)
     wheel_dir = tmp_path / "dist"
-    built = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(wheel_dir), str(source)],
-                           capture_output=True, text=True, timeout=600)
+    built = subprocess.run(
+        [sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(wheel_dir), str(source)],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert built.returncode == 0, built.stderr[-3000:]
     wheel = next(wheel_dir.glob("gridrl-*.whl"))
     venv = tmp_path / "fresh"
     subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)], check=True, timeout=120)
     python = venv / "bin" / "python"
-    installed = subprocess.run([sys.executable, "-m", "pip", "--python", str(python), "install", "-q", "--no-deps",
-                                str(wheel)], capture_output=True, text=True, timeout=600)
+    installed = subprocess.run(
+        [sys.executable, "-m", "pip", "--python", str(python), "install", "-q", "--no-deps", str(wheel)],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert installed.returncode == 0, installed.stderr[-3000:]
-    site = subprocess.run([str(python), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
-                          capture_output=True, text=True, check=True).stdout.strip()
+    site = subprocess.run(
+        [str(python), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout.strip()
     # a plain path line: this venv's packages (torch, lightsim2grid, ...) without its editable gridrl finder
     (Path(site) / "borrowed_dependencies.pth").write_text(sysconfig.get_paths()["purelib"] + "\n")
-    script = ("import gridrl, yaml\n"
-              "from gridrl.grid import available_grids, load_grid\n"
-              "print(gridrl.__file__)\n"
-              "for name in available_grids():\n"
-              "    g = load_grid(name)\n"
-              "    print(name, g.n_bus, len(g.hvdc))\n")
+    script = (
+        "import gridrl, yaml\n"
+        "from gridrl.grid import available_grids, load_grid\n"
+        "print(gridrl.__file__)\n"
+        "for name in available_grids():\n"
+        "    g = load_grid(name)\n"
+        "    print(name, g.n_bus, len(g.hvdc))\n"
+    )
     outside = tmp_path / "elsewhere"
     outside.mkdir()
     run = subprocess.run([str(python), "-c", script], cwd=outside, capture_output=True, text=True, timeout=300)

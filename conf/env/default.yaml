@@ -6,6 +6,6 @@ reward:                   # eq. 19-22
   e2: 100.0               # MW of losses per unit of reward
   e3: 10000.0             # MW^2 of squared overflow per unit
   e4: 100.0               # MW of uncovered imbalance per unit
-  c_sys: loss_mw          # loss_mw | production_cost
+  c_sys: loss_mw          # loss_mw | production_cost_per_h
   variant: strict         # strict (positive branch needs frequency too) | paper (eq. 22 as printed)
   diverged_reward: -10.0

@@ -3,9 +3,28 @@
 ``EnsembleDecider.decide(snapshot)`` validates every agent's proposal with one AC power flow and
 falls back to the optimisation oracle (or the benchmark); ``load_policy`` / ``export_policy`` move
 policies out of training runs."""
-from gridrl.deploy.decider import Decision, EnsembleDecider, Snapshot, SnapshotError
-from gridrl.deploy.policy import (DeterministicPolicy, deterministic_policy, export_policy, load_policy, policy_from_state,
-                                  quantize_policy, read_policy_file)
 
-__all__ = ["Decision", "EnsembleDecider", "Snapshot", "SnapshotError", "DeterministicPolicy", "deterministic_policy",
-           "export_policy", "load_policy", "policy_from_state", "quantize_policy", "read_policy_file"]
+from gridrl.deploy.decider import Decision, EnsembleDecider, Snapshot, SnapshotError
+from gridrl.deploy.policy import (
+    DeterministicPolicy,
+    deterministic_policy,
+    export_policy,
+    load_policy,
+    policy_from_state,
+    quantize_policy,
+    read_policy_file,
+)
+
+__all__ = [
+    "Decision",
+    "EnsembleDecider",
+    "Snapshot",
+    "SnapshotError",
+    "DeterministicPolicy",
+    "deterministic_policy",
+    "export_policy",
+    "load_policy",
+    "policy_from_state",
+    "quantize_policy",
+    "read_policy_file",
+]

@@ -2,6 +2,7 @@
 and an optimisation (or the proportional benchmark) is the fallback, with the reason recorded.
 
 This follows the paper's recommendation (combine and validate the five agents before execution)."""
+
 from __future__ import annotations
 
 import time
@@ -15,14 +16,14 @@ import torch
 # check_layout and its error come through gridrl.deploy.policy, so that where they live is decided in one place
 from gridrl.deploy.policy import CheckpointMismatchError, DeterministicPolicy, check_layout, load_policy
 from gridrl.envs import apply_redispatch, observation_size, observation_vector
-from gridrl.envs.frequency_env import production_cost
+from gridrl.envs.frequency_env import production_cost_per_h
 from gridrl.grid import Grid
 from gridrl.powerflow import PowerFlowInputs, PowerFlowResult
 from gridrl.scenarios.dataset import grid_fingerprint
 from gridrl.scenarios.oracle import RedispatchOracle
 from gridrl.scenarios.problem import LIMIT_TOLERANCE_MW, ControlProblem
 
-ARRAY_FIELDS = ("gen_setpoint_mw", "load_p_mw", "load_q_mvar", "hvdc_mw")
+ARRAY_FIELDS = ("gen_setpoint_mw", "load_p_mw", "load_q_mvar", "hvdc_p_mw")
 
 
 class SnapshotError(ValueError):
@@ -44,8 +45,9 @@ def _as_array(name: str, value) -> np.ndarray:
     except (TypeError, ValueError) as err:  # ragged lists
         raise SnapshotError(f"snapshot.{name} is not a numeric array ({type(value).__name__}: {err})") from None
     if array.dtype.kind not in "iuf":
-        raise SnapshotError(f"snapshot.{name} has dtype {array.dtype} ({type(value).__name__}); it needs real "
-                            f"numbers (float or int)")
+        raise SnapshotError(
+            f"snapshot.{name} has dtype {array.dtype} ({type(value).__name__}); it needs real numbers (float or int)"
+        )
     return array.astype(np.float64, copy=False)
 
 
@@ -56,8 +58,10 @@ def _as_outage(value) -> int:
         value = value.detach().cpu().numpy()
     array = np.asarray(value)
     if array.size != 1:
-        raise SnapshotError(f"snapshot.branch_outage must be one branch row or -1, got {array.size} values "
-                            f"{array.reshape(-1)[:10].tolist()}")
+        raise SnapshotError(
+            f"snapshot.branch_outage must be one branch row or -1, got {array.size} values "
+            f"{array.reshape(-1)[:10].tolist()}"
+        )
     item = array.reshape(-1)[0]
     if array.dtype.kind == "b":
         raise SnapshotError(f"snapshot.branch_outage={bool(item)!r} is a bool, not a branch row or -1")
@@ -66,8 +70,9 @@ def _as_outage(value) -> int:
     if array.dtype.kind != "f":
         raise SnapshotError(f"snapshot.branch_outage={item!r} has dtype {array.dtype}, not an integer branch row")
     if not np.isfinite(item) or item != np.round(item):
-        raise SnapshotError(f"snapshot.branch_outage={float(item)!r} is not an integer branch row (refusing to "
-                            f"truncate it)")
+        raise SnapshotError(
+            f"snapshot.branch_outage={float(item)!r} is not an integer branch row (refusing to truncate it)"
+        )
     return int(item)
 
 
@@ -76,7 +81,7 @@ class Snapshot:
     """One post-disturbance operating point, arrays in the case file's row order.
 
     gen_setpoint_mw: (n_gen,) setpoints before the correction; load_p_mw, load_q_mvar: (n_load,)
-    demand; hvdc_mw: (n_hvdc,) what each HVDC infeed still delivers; branch_outage: branch row out
+    demand; hvdc_p_mw: (n_hvdc,) what each HVDC infeed still delivers; branch_outage: branch row out
     of service or -1 (any branch, monitored ones included: they trip too).
 
     Lists, tensors and integer arrays become float64 arrays and an integral float outage (2.0) an
@@ -87,7 +92,7 @@ class Snapshot:
     gen_setpoint_mw: np.ndarray
     load_p_mw: np.ndarray
     load_q_mvar: np.ndarray
-    hvdc_mw: np.ndarray
+    hvdc_p_mw: np.ndarray
     branch_outage: int = -1
 
     def __post_init__(self):
@@ -99,13 +104,10 @@ class Snapshot:
         self.branch_outage = _as_outage(self.branch_outage)
 
     @classmethod
-    def from_mapping(cls, data: Mapping) -> "Snapshot":
-        """From a dict or a dataset row (TensorDict); ``hvdc_post_mw`` is accepted for ``hvdc_mw``."""
+    def from_mapping(cls, data: Mapping) -> Snapshot:
+        """From a dict or a dataset row (TensorDict) holding the fields by their names."""
         get = lambda k: data[k] if k in data.keys() else None  # noqa: E731
-        hvdc = get("hvdc_mw")
-        hvdc = get("hvdc_post_mw") if hvdc is None else hvdc
-        values = {"gen_setpoint_mw": get("gen_setpoint_mw"), "load_p_mw": get("load_p_mw"),
-                  "load_q_mvar": get("load_q_mvar"), "hvdc_mw": hvdc}
+        values = {k: get(k) for k in ("gen_setpoint_mw", "load_p_mw", "load_q_mvar", "hvdc_p_mw")}
         missing = [k for k, v in values.items() if v is None]
         if missing:
             raise SnapshotError(f"snapshot is missing {missing} (has {sorted(map(str, data.keys()))})")
@@ -118,30 +120,41 @@ class Snapshot:
         round-off allowed) or an out-of-service unit's not 0, a branch_outage that is not a branch row
         or -1. Negative demand is allowed (MATPOWER loads can be negative)."""
         self._normalize()  # fields may have been replaced since construction
-        expected = {"gen_setpoint_mw": grid.n_gen, "load_p_mw": grid.n_load, "load_q_mvar": grid.n_load,
-                    "hvdc_mw": len(grid.hvdc)}
+        expected = {
+            "gen_setpoint_mw": grid.n_gen,
+            "load_p_mw": grid.n_load,
+            "load_q_mvar": grid.n_load,
+            "hvdc_p_mw": len(grid.hvdc),
+        }
         for name, size in expected.items():
             value = getattr(self, name)
             if value.shape != (size,):
                 raise SnapshotError(f"snapshot.{name} has shape {value.shape}, grid {grid.name!r} needs ({size},)")
             bad = np.flatnonzero(~np.isfinite(value))
             if len(bad):
-                raise SnapshotError(f"snapshot.{name} is not finite at {_rows_and_values(value, bad)}; "
-                                    f"refusing to decide on it")
+                raise SnapshotError(
+                    f"snapshot.{name} is not finite at {_rows_and_values(value, bad)}; refusing to decide on it"
+                )
         sp, on = self.gen_setpoint_mw, grid.gen_in_service
         p_min, p_max = grid.gen_p_min_mw, grid.gen_p_max_mw
         outside = np.flatnonzero(on & ((sp < p_min - LIMIT_TOLERANCE_MW) | (sp > p_max + LIMIT_TOLERANCE_MW)))
         if len(outside):
             limits = np.c_[p_min[outside[:10]], p_max[outside[:10]]].round(6).tolist()
-            raise SnapshotError(f"snapshot.gen_setpoint_mw is outside [Pmin, Pmax] of grid {grid.name!r} at "
-                                f"{_rows_and_values(sp, outside)} (limits {limits}); refusing to decide on it")
+            raise SnapshotError(
+                f"snapshot.gen_setpoint_mw is outside [Pmin, Pmax] of grid {grid.name!r} at "
+                f"{_rows_and_values(sp, outside)} (limits {limits}); refusing to decide on it"
+            )
         off = np.flatnonzero(~on & (np.abs(sp) > LIMIT_TOLERANCE_MW))
         if len(off):
-            raise SnapshotError(f"snapshot.gen_setpoint_mw is nonzero for out-of-service units of grid {grid.name!r} "
-                                f"at {_rows_and_values(sp, off)}; refusing to decide on it")
+            raise SnapshotError(
+                f"snapshot.gen_setpoint_mw is nonzero for out-of-service units of grid {grid.name!r} "
+                f"at {_rows_and_values(sp, off)}; refusing to decide on it"
+            )
         if not -1 <= self.branch_outage < grid.n_branch:
-            raise SnapshotError(f"snapshot.branch_outage={self.branch_outage} is not a branch row of {grid.name!r} "
-                                f"(0..{grid.n_branch - 1}) or -1")
+            raise SnapshotError(
+                f"snapshot.branch_outage={self.branch_outage} is not a branch row of {grid.name!r} "
+                f"(0..{grid.n_branch - 1}) or -1"
+            )
 
     def inputs(self, gen_p_mw: np.ndarray | None = None, shed_mw: np.ndarray | None = None) -> PowerFlowInputs:
         """Power-flow inputs, one row per setpoint row (default: the snapshot's own setpoints)."""
@@ -150,9 +163,13 @@ class Snapshot:
         load = np.repeat(self.load_p_mw[None], n, axis=0)
         if shed_mw is not None:
             load = load - shed_mw
-        return PowerFlowInputs(load_p_mw=load, load_q_mvar=np.repeat(self.load_q_mvar[None], n, axis=0), gen_p_mw=gen,
-                               hvdc_p_mw=np.repeat(self.hvdc_mw[None], n, axis=0),
-                               branch_outage=np.full(n, int(self.branch_outage), dtype=np.int64))
+        return PowerFlowInputs(
+            load_p_mw=load,
+            load_q_mvar=np.repeat(self.load_q_mvar[None], n, axis=0),
+            gen_p_mw=gen,
+            hvdc_p_mw=np.repeat(self.hvdc_p_mw[None], n, axis=0),
+            branch_outage=np.full(n, int(self.branch_outage), dtype=np.int64),
+        )
 
 
 @dataclass
@@ -196,15 +213,21 @@ class EnsembleDecider:
             grid and layout, and a zeros observation of the grid's size must give a finite
             (1, n_actions) action; else ``CheckpointMismatchError`` names the agent and both layouts.
         fallback: ``"oracle"`` (``RedispatchOracle``, then the benchmark if the oracle fails) or ``"benchmark"``.
-        objective: ``"loss_mw"`` or ``"production_cost"``: how feasible candidates are ranked.
+        objective: ``"loss_mw"`` or ``"production_cost_per_h"``: how feasible candidates are ranked.
     """
 
-    def __init__(self, problem: ControlProblem, policies: Sequence[DeterministicPolicy], fallback: str = "oracle",
-                 objective: str = "loss_mw", oracle: RedispatchOracle | None = None):
+    def __init__(
+        self,
+        problem: ControlProblem,
+        policies: Sequence[DeterministicPolicy],
+        fallback: str = "oracle",
+        objective: str = "loss_mw",
+        oracle: RedispatchOracle | None = None,
+    ):
         if fallback not in ("oracle", "benchmark"):
             raise ValueError(f"fallback must be 'oracle' or 'benchmark', got {fallback!r}")
-        if objective not in ("loss_mw", "production_cost"):
-            raise ValueError(f"objective must be 'loss_mw' or 'production_cost', got {objective!r}")
+        if objective not in ("loss_mw", "production_cost_per_h"):
+            raise ValueError(f"objective must be 'loss_mw' or 'production_cost_per_h', got {objective!r}")
         if not policies:
             raise ValueError("an ensemble needs at least one policy")
         self.problem, self.grid = problem, problem.grid
@@ -224,11 +247,19 @@ class EnsembleDecider:
             meta = getattr(policy, "meta", None)
             if isinstance(meta, Mapping) and meta.get("fingerprint") is not None:
                 fingerprint = grid_fingerprint(self.problem) if fingerprint is None else fingerprint
-                check_layout(f"agent {i} ({meta.get('path', 'policy in memory')})", dict(meta), fingerprint, n_obs,
-                             n_act, target=target)
+                check_layout(
+                    f"agent {i} ({meta.get('path', 'policy in memory')})",
+                    dict(meta),
+                    fingerprint,
+                    n_obs,
+                    n_act,
+                    target=target,
+                )
             obs_size, actions = getattr(policy, "obs_size", None), getattr(policy, "n_actions", None)
-            theirs = f"observation size {'unknown' if obs_size is None else obs_size}, " \
-                     f"{'unknown' if actions is None else actions} actions"
+            theirs = (
+                f"observation size {'unknown' if obs_size is None else obs_size}, "
+                f"{'unknown' if actions is None else actions} actions"
+            )
             if (obs_size is not None and obs_size != n_obs) or (actions is not None and actions != n_act):
                 raise CheckpointMismatchError(f"agent {i}: policy made for {theirs}, not for {target} ({ours})")
             try:
@@ -236,18 +267,24 @@ class EnsembleDecider:
                     out = torch.as_tensor(policy(torch.zeros(1, n_obs, dtype=torch.float32)))
             except Exception as err:  # any failure on the grid's observation is a layout mismatch
                 first = (str(err).strip().splitlines() or [""])[0]
-                raise CheckpointMismatchError(f"agent {i}: policy ({theirs}) fails on a (1, {n_obs}) observation of "
-                                              f"{target} ({ours}): {type(err).__name__}: {first}") from err
+                raise CheckpointMismatchError(
+                    f"agent {i}: policy ({theirs}) fails on a (1, {n_obs}) observation of "
+                    f"{target} ({ours}): {type(err).__name__}: {first}"
+                ) from err
             if tuple(out.shape) != (1, n_act):
-                raise CheckpointMismatchError(f"agent {i}: policy ({theirs}) gives an action of shape {tuple(out.shape)} "
-                                              f"on a (1, {n_obs}) observation of {target}, which needs (1, {n_act}) "
-                                              f"({ours})")
+                raise CheckpointMismatchError(
+                    f"agent {i}: policy ({theirs}) gives an action of shape {tuple(out.shape)} "
+                    f"on a (1, {n_obs}) observation of {target}, which needs (1, {n_act}) "
+                    f"({ours})"
+                )
             if not bool(torch.isfinite(out).all()):
-                raise CheckpointMismatchError(f"agent {i}: policy ({theirs}) gives a non-finite action on a zeros "
-                                              f"observation of {target} ({ours})")
+                raise CheckpointMismatchError(
+                    f"agent {i}: policy ({theirs}) gives a non-finite action on a zeros "
+                    f"observation of {target} ({ours})"
+                )
 
     @classmethod
-    def from_runs(cls, problem: ControlProblem, paths: Sequence[str | Path], **kwargs) -> "EnsembleDecider":
+    def from_runs(cls, problem: ControlProblem, paths: Sequence[str | Path], **kwargs) -> EnsembleDecider:
         """From training run folders (or policy files); each is checked against ``problem``."""
         return cls(problem, [load_policy(p, problem)[0] for p in paths], **kwargs)
 
@@ -257,12 +294,15 @@ class EnsembleDecider:
         return ok, count
 
     def _objective(self, res: PowerFlowResult) -> np.ndarray:
-        return res.loss_mw if self.objective == "loss_mw" else production_cost(self.grid, res.gen_p_mw)
+        return res.loss_mw if self.objective == "loss_mw" else production_cost_per_h(self.grid, res.gen_p_mw)
 
     @staticmethod
     def _non_finite(i: int, action: np.ndarray) -> str:
-        parts = [f"{label} at action rows {np.flatnonzero(mask)[:10].tolist()}"
-                 for label, mask in (("NaN", np.isnan(action)), ("inf", np.isinf(action))) if mask.any()]
+        parts = [
+            f"{label} at action rows {np.flatnonzero(mask)[:10].tolist()}"
+            for label, mask in (("NaN", np.isnan(action)), ("inf", np.isinf(action)))
+            if mask.any()
+        ]
         return f"agent {i} proposed a non-finite action ({'; '.join(parts)})"
 
     @torch.no_grad()
@@ -288,20 +328,41 @@ class EnsembleDecider:
         valid = np.array([i for i in range(n) if i not in refused], dtype=np.int64)
         actions = np.clip(raw[valid], -1.0, 1.0)
         m = len(valid)
-        candidates: list[dict] = [{"agent": i, "refused": True, "reason": refused.get(i, ""), "feasible": False,
-                                   "converged": False, "freq_dev_hz": None, "overflow_count": None, "loss_mw": None}
-                                  for i in range(n)]  # the validated ones are filled in below
+        candidates: list[dict] = [
+            {
+                "agent": i,
+                "refused": True,
+                "reason": refused.get(i, ""),
+                "feasible": False,
+                "converged": False,
+                "freq_dev_hz": None,
+                "overflow_count": None,
+                "loss_mw": None,
+            }
+            for i in range(n)
+        ]  # the validated ones are filled in below
         ok = np.zeros(0, dtype=bool)
         if m:
-            setpoints, shed = apply_redispatch(self.problem, actions, np.repeat(snap.gen_setpoint_mw[None], m, axis=0),
-                                               np.repeat(snap.load_p_mw[None], m, axis=0), np.zeros((m, self.grid.n_load)))
+            setpoints, shed = apply_redispatch(
+                self.problem,
+                actions,
+                np.repeat(snap.gen_setpoint_mw[None], m, axis=0),
+                np.repeat(snap.load_p_mw[None], m, axis=0),
+                np.zeros((m, self.grid.n_load)),
+            )
             res = self.problem.solve(snap.inputs(setpoints, shed))
             ok, count = self._feasible(res, setpoints)
             score = self._objective(res)
             for j, i in enumerate(valid.tolist()):
-                candidates[i] = {"agent": i, "refused": False, "feasible": bool(ok[j]), "converged": bool(res.converged[j]),
-                                 "freq_dev_hz": float(res.freq_dev_hz[j]), "overflow_count": int(count[j]),
-                                 "loss_mw": float(res.loss_mw[j])}
+                candidates[i] = {
+                    "agent": i,
+                    "refused": False,
+                    "feasible": bool(ok[j]),
+                    "converged": bool(res.converged[j]),
+                    "freq_dev_hz": float(res.freq_dev_hz[j]),
+                    "overflow_count": int(count[j]),
+                    "loss_mw": float(res.loss_mw[j]),
+                }
         t3 = time.perf_counter()
         timings = {"observation": 1e3 * (t1 - t0), "policies": 1e3 * (t2 - t1), "validation": 1e3 * (t3 - t2)}
         refusals = "; ".join(refused.values())
@@ -309,9 +370,19 @@ class EnsembleDecider:
             j = int(np.flatnonzero(ok)[np.argmin(score[ok])])
             best = int(valid[j])
             timings["total"] = 1e3 * (time.perf_counter() - t0)
-            return Decision(f"agent {best}", actions[j].astype(np.float32), setpoints[j], shed[j], True,
-                            float(res.freq_dev_hz[j]), int(count[j]), float(res.loss_mw[j]), reason=refusals,
-                            candidates=candidates, timings_ms=timings)
+            return Decision(
+                f"agent {best}",
+                actions[j].astype(np.float32),
+                setpoints[j],
+                shed[j],
+                True,
+                float(res.freq_dev_hz[j]),
+                int(count[j]),
+                float(res.loss_mw[j]),
+                reason=refusals,
+                candidates=candidates,
+                timings_ms=timings,
+            )
 
         def why(c: dict) -> str:
             if c["refused"]:
@@ -333,12 +404,29 @@ class EnsembleDecider:
             out = self.oracle.solve(snap.inputs(), post)
             if out.feasible:
                 count = int(self.problem.overflow_count(out.result)[0])
-                return Decision("oracle", None, out.gen_setpoint_mw, out.shed_mw, True, float(out.result.freq_dev_hz[0]),
-                                count, float(out.loss_mw), reason=reason)
+                return Decision(
+                    "oracle",
+                    None,
+                    out.gen_setpoint_mw,
+                    out.shed_mw,
+                    True,
+                    float(out.result.freq_dev_hz[0]),
+                    count,
+                    float(out.loss_mw),
+                    reason=reason,
+                )
             reason += f"; oracle: {out.reason}"
         setpoint = self.problem.benchmark_setpoints(snap.gen_setpoint_mw[None], post.primary_response_mw)
         res = self.problem.solve(snap.inputs(setpoint))
         ok, count = self._feasible(res, setpoint)
-        return Decision("benchmark", None, setpoint[0], np.zeros(self.grid.n_load), bool(ok[0]),
-                        float(res.freq_dev_hz[0]), int(count[0]), float(res.loss_mw[0]),
-                        reason=reason + ("" if ok[0] else "; benchmark leaves the case unsolved too"))
+        return Decision(
+            "benchmark",
+            None,
+            setpoint[0],
+            np.zeros(self.grid.n_load),
+            bool(ok[0]),
+            float(res.freq_dev_hz[0]),
+            int(count[0]),
+            float(res.loss_mw[0]),
+            reason=reason + ("" if ok[0] else "; benchmark leaves the case unsolved too"),
+        )

@@ -1,5 +1,6 @@
 """Trained policies outside the training loop: loading with layout checks, a plain deterministic
 module, and export (``torch.export`` program or TorchScript)."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -56,11 +57,15 @@ def read_policy_file(path: str | Path) -> tuple[Path, dict]:
     if path.is_dir():
         path = path / POLICY_FILE
     if not path.is_file():
-        raise FileNotFoundError(f"{path}: no trained policy here (expected the {POLICY_FILE} that recipes/train.py writes)")
+        raise FileNotFoundError(
+            f"{path}: no trained policy here (expected the {POLICY_FILE} that recipes/train.py writes)"
+        )
     return path, read_checkpoint(path)
 
 
-def policy_from_state(state: dict, path: Path, problem: ControlProblem | None = None) -> tuple[DeterministicPolicy, dict]:
+def policy_from_state(
+    state: dict, path: Path, problem: ControlProblem | None = None
+) -> tuple[DeterministicPolicy, dict]:
     """The deterministic policy in a ``read_policy_file`` content; see ``load_policy``."""
     try:
         meta, algo = dict(state["meta"]), state["config"]["algo"]
@@ -69,9 +74,17 @@ def policy_from_state(state: dict, path: Path, problem: ControlProblem | None = 
         raise CheckpointMismatchError(f"{path}: not a gridrl policy file (missing {err})") from None
     if problem is not None:
         grid = problem.grid
-        check_layout(path, meta, grid_fingerprint(problem), observation_size(grid),
-                     grid.n_plant + len(grid.controllable_loads), target=f"grid {grid.name!r}")
-    actor = make_actor(int(meta["obs_size"]), int(meta["n_actions"]), list(algo["hidden"]), algo.get("activation", "relu"))
+        check_layout(
+            path,
+            meta,
+            grid_fingerprint(problem),
+            observation_size(grid),
+            grid.n_plant + len(grid.controllable_loads),
+            target=f"grid {grid.name!r}",
+        )
+    actor = make_actor(
+        int(meta["obs_size"]), int(meta["n_actions"]), list(algo["hidden"]), algo.get("activation", "relu")
+    )
     actor.load_state_dict(actor_state)
     meta["path"] = str(path)
     policy = deterministic_policy(actor, int(meta["n_actions"]))

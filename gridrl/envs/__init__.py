@@ -1,5 +1,14 @@
 """Layer 4: the batched TorchRL environment, its reward/cost transforms and the gymnasium env."""
+
 from gridrl.envs.frequency_env import FrequencyControlEnv, apply_redispatch, observation_size, observation_vector
 from gridrl.envs.transforms import FrequencyControlReward, OverflowCost, make_env
 
-__all__ = ["FrequencyControlEnv", "apply_redispatch", "observation_size", "observation_vector", "FrequencyControlReward", "OverflowCost", "make_env"]
+__all__ = [
+    "FrequencyControlEnv",
+    "apply_redispatch",
+    "observation_size",
+    "observation_vector",
+    "FrequencyControlReward",
+    "OverflowCost",
+    "make_env",
+]

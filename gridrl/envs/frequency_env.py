@@ -14,6 +14,7 @@ Action, per env, shape (n_plant + n_controllable_load,), in [-1, 1]:
   * controllable load j: max(a_j, 0) times its sheddable amount (``max_shed_fraction`` of its demand)
     is shed; a_j <= 0 sheds nothing.
 """
+
 from __future__ import annotations
 
 from typing import Any
@@ -31,22 +32,31 @@ from gridrl.scenarios.problem import ControlProblem
 from gridrl.scenarios.sampler import SnapshotSampler
 
 PHYSICAL_VECTOR_KEYS = {  # key -> size attribute (units in the key name)
-    "bus_vm_pu": "n_bus", "bus_va_deg": "n_bus", "bus_p_inj_mw": "n_bus", "bus_q_inj_mvar": "n_bus",
-    "branch_p_from_mw": "n_branch", "branch_q_from_mvar": "n_branch", "branch_p_to_mw": "n_branch",
-    "branch_q_to_mvar": "n_branch", "gen_p_mw": "n_gen", "gen_q_mvar": "n_gen",
-    "monitored_flow_mw": "n_monitored", "monitored_loading": "n_monitored", "overflow_mw": "n_monitored",
+    "bus_vm_pu": "n_bus",
+    "bus_va_deg": "n_bus",
+    "bus_p_inj_mw": "n_bus",
+    "bus_q_inj_mvar": "n_bus",
+    "branch_p_from_mw": "n_branch",
+    "branch_q_from_mvar": "n_branch",
+    "branch_p_to_mw": "n_branch",
+    "branch_q_to_mvar": "n_branch",
+    "gen_p_mw": "n_gen",
+    "gen_q_mvar": "n_gen",
+    "monitored_flow_mw": "n_monitored",
+    "monitored_loading_frac": "n_monitored",
+    "overflow_mw": "n_monitored",
 }
-PHYSICAL_SCALAR_KEYS = ("imbalance_mw", "freq_dev_hz", "loss_mw", "production_cost", "benchmark_loss_mw")
+PHYSICAL_SCALAR_KEYS = ("imbalance_mw", "freq_dev_hz", "loss_mw", "production_cost_per_h", "benchmark_loss_mw")
 FLAG_KEYS = ("converged", "solved")
 
 
-def production_cost(grid: Grid, gen_p_mw: np.ndarray) -> np.ndarray:
+def production_cost_per_h(grid: Grid, gen_p_mw: np.ndarray) -> np.ndarray:
     """(B,) total production cost from the case's polynomial gencost ($/h); 0 without gencost."""
     gc = grid.case.gencost
     if gc is None:
         return np.zeros(gen_p_mw.shape[0])
     n = int(gc[0, 3])
-    coeffs = gc[: grid.n_gen, 4: 4 + n]  # highest power first
+    coeffs = gc[: grid.n_gen, 4 : 4 + n]  # highest power first
     if np.any(gc[: grid.n_gen, 0] != 2):
         return np.zeros(gen_p_mw.shape[0])  # piecewise-linear costs: not supported, reported as 0
     cost = np.zeros_like(gen_p_mw)
@@ -60,7 +70,9 @@ def observation_size(grid: Grid) -> int:
     return grid.n_bus + 2 * grid.n_branch + 2 * grid.n_gen + 2 + grid.n_monitored
 
 
-def observation_vector(problem: ControlProblem, res: PowerFlowResult, monitored_flow_mw: np.ndarray | None = None) -> np.ndarray:
+def observation_vector(
+    problem: ControlProblem, res: PowerFlowResult, monitored_flow_mw: np.ndarray | None = None
+) -> np.ndarray:
     """(B, observation_size) flat observation of solved states, MW and MVAr in per unit of the case's base.
 
     Layout: bus |V| (p.u.), branch P_from and Q_from, generator P and Q, the imbalance taken up by
@@ -68,14 +80,24 @@ def observation_vector(problem: ControlProblem, res: PowerFlowResult, monitored_
     """
     base = problem.grid.base_mva
     flow = problem.monitored_flow_mw(res) if monitored_flow_mw is None else monitored_flow_mw
-    return np.concatenate([
-        res.bus_vm_pu, res.branch_p_from_mw / base, res.branch_q_from_mvar / base, res.gen_p_mw / base,
-        res.gen_q_mvar / base, res.primary_response_mw[:, None] / base, res.freq_dev_hz[:, None],
-        flow / problem.limit_mw], axis=1)
+    return np.concatenate(
+        [
+            res.bus_vm_pu,
+            res.branch_p_from_mw / base,
+            res.branch_q_from_mvar / base,
+            res.gen_p_mw / base,
+            res.gen_q_mvar / base,
+            res.primary_response_mw[:, None] / base,
+            res.freq_dev_hz[:, None],
+            flow / problem.limit_mw,
+        ],
+        axis=1,
+    )
 
 
-def apply_redispatch(problem: ControlProblem, action: np.ndarray, setpoint_mw: np.ndarray, load_p_mw: np.ndarray,
-                     shed_mw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def apply_redispatch(
+    problem: ControlProblem, action: np.ndarray, setpoint_mw: np.ndarray, load_p_mw: np.ndarray, shed_mw: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """Eq. 18: new (B, n_gen) setpoints and (B, n_load) shed MW after a (B, n_actions) action in [-1, 1].
 
     Plant k moves each of its units by a_k times the unit's up- (a_k > 0) or down-reserve (a_k < 0);
@@ -89,7 +111,7 @@ def apply_redispatch(problem: ControlProblem, action: np.ndarray, setpoint_mw: n
     shed = np.array(shed_mw, dtype=np.float64, copy=True)
     if len(g.controllable_loads):
         loads = g.controllable_loads
-        shed_share = np.clip(action[:, g.n_plant:], 0.0, 1.0)
+        shed_share = np.clip(action[:, g.n_plant :], 0.0, 1.0)
         target = shed_share * g.max_shed_fraction * np.clip(load_p_mw[:, loads], 0.0, None)
         shed[:, loads] = np.maximum(shed[:, loads], target)
     return setpoint, shed
@@ -109,15 +131,26 @@ class FrequencyControlEnv(EnvBase):
         n_threads: power-flow threads.
     """
 
-    def __init__(self, grid: Grid | str = "ieee39", dataset: TensorDictBase | None = None,
-                 batch_size: tuple[int, ...] | torch.Size = (), max_steps: int = 1,
-                 freq_tolerance_hz: float = 0.02, sequential: bool = False, n_threads: int = 1,
-                 seed: int | None = None, problem: ControlProblem | None = None, device: Any = "cpu"):
+    def __init__(
+        self,
+        grid: Grid | str = "ieee39",
+        dataset: TensorDictBase | None = None,
+        batch_size: tuple[int, ...] | torch.Size = (),
+        max_steps: int = 1,
+        freq_tolerance_hz: float = 0.02,
+        sequential: bool = False,
+        n_threads: int = 1,
+        seed: int | None = None,
+        problem: ControlProblem | None = None,
+        device: Any = "cpu",
+    ):
         super().__init__(batch_size=torch.Size(batch_size), device=device)
         self.grid = load_grid(grid) if not isinstance(grid, Grid) else grid
         if not self.grid.hvdc:
-            raise GridConfigError(f"{self.grid.overlay_path or self.grid.case_path}: grid {self.grid.name!r} has no HVDC "
-                                  "infeed, so there is no disturbance to control: add one under 'hvdc:' in its overlay")
+            raise GridConfigError(
+                f"{self.grid.overlay_path or self.grid.case_path}: grid {self.grid.name!r} has no HVDC "
+                "infeed, so there is no disturbance to control: add one under 'hvdc:' in its overlay"
+            )
         self.problem = problem or ControlProblem(self.grid, n_threads=n_threads, freq_tolerance_hz=freq_tolerance_hz)
         self.max_steps = int(max_steps)
         if self.max_steps < 1:
@@ -186,11 +219,18 @@ class FrequencyControlEnv(EnvBase):
         solved = p.solved(res, self._setpoint[rows], count)
         out = {k: getattr(res, k) for k in STATE_FIELDS}
         out.update(
-            monitored_flow_mw=flow, monitored_loading=flow / p.limit_mw, overflow_mw=overflow,
-            imbalance_mw=res.primary_response_mw[:, None], freq_dev_hz=res.freq_dev_hz[:, None],
-            loss_mw=res.loss_mw[:, None], production_cost=production_cost(g, res.gen_p_mw)[:, None],
-            benchmark_loss_mw=self._benchmark_loss[rows][:, None], converged=converged[:, None],
-            solved=solved[:, None], overflow_count=count[:, None], snapshot_index=self._index[rows][:, None],
+            monitored_flow_mw=flow,
+            monitored_loading_frac=flow / p.limit_mw,
+            overflow_mw=overflow,
+            imbalance_mw=res.primary_response_mw[:, None],
+            freq_dev_hz=res.freq_dev_hz[:, None],
+            loss_mw=res.loss_mw[:, None],
+            production_cost_per_h=production_cost_per_h(g, res.gen_p_mw)[:, None],
+            benchmark_loss_mw=self._benchmark_loss[rows][:, None],
+            converged=converged[:, None],
+            solved=solved[:, None],
+            overflow_count=count[:, None],
+            snapshot_index=self._index[rows][:, None],
         )
         out["observation"] = observation_vector(p, res, flow)
         return out
@@ -214,7 +254,7 @@ class FrequencyControlEnv(EnvBase):
         """NumPy views (no copy for memory-mapped datasets) of the fields a reset reads."""
         if dataset is None:
             return None
-        keys = ["gen_setpoint_mw", "load_p_mw", "load_q_mvar", "hvdc_post_mw", "branch_outage", ("benchmark", "loss_mw")]
+        keys = ["gen_setpoint_mw", "load_p_mw", "load_q_mvar", "hvdc_p_mw", "branch_outage", ("benchmark", "loss_mw")]
         post = dataset.get("post", None)
         if post is not None and "bus_vm_pu" in post.keys():
             keys += [("post", f) for f in RESULT_FIELDS + ("converged",)]
@@ -222,16 +262,20 @@ class FrequencyControlEnv(EnvBase):
 
     # ------------------------------------------------------------------ reset
     def _draw(self, rows: np.ndarray | slice) -> PowerFlowResult | None:
-        """Load snapshots into ``rows`` (indices, or ``slice(None)`` for all); returns their post-disturbance state when stored."""
+        """Load snapshots into ``rows`` (indices, or ``slice(None)`` for all); returns their
+        post-disturbance state when stored."""
         k = self.n_envs if isinstance(rows, slice) else len(rows)
-        self._draw_state = {"rng": self._rng.bit_generator.state, "cursor": self._cursor,
-                            "all_rows": isinstance(rows, slice)}
+        self._draw_state = {
+            "rng": self._rng.bit_generator.state,
+            "cursor": self._cursor,
+            "all_rows": isinstance(rows, slice),
+        }
         if self.dataset is None:
             batch = self._sampler.sample(k, self._rng)
             self._setpoint[rows] = batch.gen_setpoint_mw
             self._load_p[rows] = batch.load_p_mw
             self._load_q[rows] = batch.load_q_mvar
-            self._hvdc[rows] = batch.hvdc_post_mw
+            self._hvdc[rows] = batch.hvdc_p_mw
             self._outage[rows] = batch.branch_outage
             self._benchmark_loss[rows] = batch.benchmark.loss_mw
             self._index[rows] = -1
@@ -246,7 +290,7 @@ class FrequencyControlEnv(EnvBase):
         self._setpoint[rows] = snap["gen_setpoint_mw"][idx]
         self._load_p[rows] = snap["load_p_mw"][idx]
         self._load_q[rows] = snap["load_q_mvar"][idx]
-        self._hvdc[rows] = snap["hvdc_post_mw"][idx]
+        self._hvdc[rows] = snap["hvdc_p_mw"][idx]
         self._outage[rows] = snap["branch_outage"][idx]
         self._benchmark_loss[rows] = snap["benchmark", "loss_mw"][idx]
         self._index[rows] = idx
@@ -255,9 +299,13 @@ class FrequencyControlEnv(EnvBase):
         return result_from_arrays({f: snap["post", f][idx] for f in RESULT_FIELDS + ("converged",)})
 
     def _inputs(self, rows: np.ndarray | slice) -> PowerFlowInputs:
-        return PowerFlowInputs(load_p_mw=self._load_p[rows] - self._shed[rows], load_q_mvar=self._load_q[rows],
-                               gen_p_mw=self._setpoint[rows], hvdc_p_mw=self._hvdc[rows],
-                               branch_outage=self._outage[rows])
+        return PowerFlowInputs(
+            load_p_mw=self._load_p[rows] - self._shed[rows],
+            load_q_mvar=self._load_q[rows],
+            gen_p_mw=self._setpoint[rows],
+            hvdc_p_mw=self._hvdc[rows],
+            branch_outage=self._outage[rows],
+        )
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         mask = None
@@ -288,8 +336,10 @@ class FrequencyControlEnv(EnvBase):
     def validate_action(self, action: torch.Tensor) -> np.ndarray:
         expected = self.batch_size + (self.n_actions,)
         if tuple(action.shape) != tuple(expected):
-            raise ValueError(f"action has shape {tuple(action.shape)}, expected {tuple(expected)} "
-                             f"({self.grid.n_plant} plants + {len(self.grid.controllable_loads)} controllable loads)")
+            raise ValueError(
+                f"action has shape {tuple(action.shape)}, expected {tuple(expected)} "
+                f"({self.grid.n_plant} plants + {len(self.grid.controllable_loads)} controllable loads)"
+            )
         a = action.detach().cpu().numpy().reshape(self.n_envs, self.n_actions).astype(np.float64)
         if not np.all(np.isfinite(a)):
             raise ValueError("action contains NaN or inf")
@@ -299,7 +349,8 @@ class FrequencyControlEnv(EnvBase):
         """Move setpoints (and shed load) of ``rows`` by a (len(rows), n_actions) action in [-1, 1]."""
         rows = slice(None) if rows is None else rows
         self._setpoint[rows], self._shed[rows] = apply_redispatch(
-            self.problem, action, self._setpoint[rows], self._load_p[rows], self._shed[rows])
+            self.problem, action, self._setpoint[rows], self._load_p[rows], self._shed[rows]
+        )
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = self.validate_action(tensordict.get("action"))
@@ -345,8 +396,11 @@ class FrequencyControlEnv(EnvBase):
         Every plant moves the same share of its reserve in the needed direction: imbalance / total reserve.
         """
         imbalance = self._last["imbalance_mw"][:, 0]
-        reserve = np.where(imbalance >= 0, self.problem.up_reserve_mw(self._setpoint).sum(axis=1),
-                           self.problem.down_reserve_mw(self._setpoint).sum(axis=1))
+        reserve = np.where(
+            imbalance >= 0,
+            self.problem.up_reserve_mw(self._setpoint).sum(axis=1),
+            self.problem.down_reserve_mw(self._setpoint).sum(axis=1),
+        )
         share = np.clip(np.divide(imbalance, reserve, out=np.zeros_like(reserve), where=reserve > 0), -1.0, 1.0)
         action = np.zeros((self.n_envs, self.n_actions))
         action[:, : self.grid.n_plant] = share[:, None]

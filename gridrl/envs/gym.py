@@ -1,4 +1,5 @@
 """Gymnasium interface: ``gymnasium.make("gridrl/FrequencyControl-v0", grid="ieee39", ...)``."""
+
 from __future__ import annotations
 
 import gymnasium
@@ -9,9 +10,24 @@ from gymnasium import spaces
 from gridrl.envs.frequency_env import PHYSICAL_VECTOR_KEYS, FrequencyControlEnv
 from gridrl.envs.transforms import make_env
 
-INFO_KEYS = ("cost", "solved", "converged", "freq_dev_hz", "imbalance_mw", "loss_mw", "overflow_count",
-             "monitored_loading", "bus_vm_pu", "bus_va_deg", "bus_p_inj_mw", "bus_q_inj_mvar",
-             "branch_p_from_mw", "branch_p_to_mw", "gen_p_mw", "gen_q_mvar")
+INFO_KEYS = (
+    "cost",
+    "solved",
+    "converged",
+    "freq_dev_hz",
+    "imbalance_mw",
+    "loss_mw",
+    "overflow_count",
+    "monitored_loading_frac",
+    "bus_vm_pu",
+    "bus_va_deg",
+    "bus_p_inj_mw",
+    "bus_q_inj_mvar",
+    "branch_p_from_mw",
+    "branch_p_to_mw",
+    "gen_p_mw",
+    "gen_q_mvar",
+)
 
 
 class GymFrequencyControlEnv(gymnasium.Env):
@@ -23,10 +39,18 @@ class GymFrequencyControlEnv(gymnasium.Env):
 
     metadata = {"render_modes": []}
 
-    def __init__(self, grid="ieee39", dataset=None, max_steps: int = 1, freq_tolerance_hz: float = 0.02,
-                 reward: dict | None = None, **kwargs):
-        self._base = FrequencyControlEnv(grid, dataset=dataset, max_steps=max_steps,
-                                         freq_tolerance_hz=freq_tolerance_hz, **kwargs)
+    def __init__(
+        self,
+        grid="ieee39",
+        dataset=None,
+        max_steps: int = 1,
+        freq_tolerance_hz: float = 0.02,
+        reward: dict | None = None,
+        **kwargs,
+    ):
+        self._base = FrequencyControlEnv(
+            grid, dataset=dataset, max_steps=max_steps, freq_tolerance_hz=freq_tolerance_hz, **kwargs
+        )
         self._env = make_env(self._base, reward=reward)
         n_obs = self._base.observation_size()
         self.observation_space = spaces.Box(-np.inf, np.inf, shape=(n_obs,), dtype=np.float32)
@@ -65,5 +89,10 @@ class GymFrequencyControlEnv(gymnasium.Env):
         nxt = td.get("next")
         self._td = nxt.exclude("reward", "cost", "done", "terminated", "truncated")
         cost = float(nxt["cost"].item())
-        return (nxt["observation"].numpy().copy(), float(nxt["reward"].item()), bool(nxt["terminated"].item()),
-                bool(nxt["truncated"].item()), self._info(nxt, cost))
+        return (
+            nxt["observation"].numpy().copy(),
+            float(nxt["reward"].item()),
+            bool(nxt["terminated"].item()),
+            bool(nxt["truncated"].item()),
+            self._info(nxt, cost),
+        )

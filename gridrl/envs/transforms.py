@@ -1,4 +1,5 @@
 """Reward (eq. 19-22) and cost (eq. 13) as TensorDict transforms over the env's physical outputs."""
+
 from __future__ import annotations
 
 import torch
@@ -8,7 +9,7 @@ from torchrl.envs import Compose, RewardSum, TransformedEnv
 from torchrl.envs.transforms import Transform
 
 REWARD_VARIANTS = ("strict", "paper")
-C_SYS_KEYS = ("loss_mw", "production_cost")  # eq. 19: system losses or production cost
+C_SYS_KEYS = ("loss_mw", "production_cost_per_h")  # eq. 19: system losses or production cost
 
 
 class _StepSignal(Transform):
@@ -29,7 +30,7 @@ class _StepSignal(Transform):
 class FrequencyControlReward(_StepSignal):
     """Eq. 22 on the state after the action.
 
-    C_sys (eq. 19) is ``loss_mw`` (system losses, sum of p_from + p_to) or ``production_cost``;
+    C_sys (eq. 19) is ``loss_mw`` (system losses, sum of p_from + p_to) or ``production_cost_per_h``;
     D_overflow (eq. 20) = sum over monitored elements of max(flow - limit, 0)^2 (MW^2);
     D_p (eq. 21) = |imbalance still taken up by primary response| (MW): what the re-dispatch and
     load shedding left uncovered of the lost power, losses included.
@@ -42,14 +43,24 @@ class FrequencyControlReward(_StepSignal):
     A diverged power flow gets ``diverged_reward``.
     """
 
-    def __init__(self, e1: float = 1.0, e2: float = 100.0, e3: float = 1.0e4, e4: float = 100.0,
-                 c_sys: str = "loss_mw", variant: str = "strict", freq_tolerance_hz: float = 0.02,
-                 diverged_reward: float = -10.0):
+    def __init__(
+        self,
+        e1: float = 1.0,
+        e2: float = 100.0,
+        e3: float = 1.0e4,
+        e4: float = 100.0,
+        c_sys: str = "loss_mw",
+        variant: str = "strict",
+        freq_tolerance_hz: float = 0.02,
+        diverged_reward: float = -10.0,
+    ):
         if variant not in REWARD_VARIANTS:
             raise ValueError(f"reward variant must be one of {REWARD_VARIANTS}, got {variant!r}")
         if c_sys not in C_SYS_KEYS:
-            raise ValueError(f"c_sys must be 'loss_mw' or 'production_cost', got {c_sys!r}")
-        super().__init__(in_keys=[c_sys, "overflow_mw", "imbalance_mw", "freq_dev_hz", "converged"], out_keys=["reward"])
+            raise ValueError(f"c_sys must be 'loss_mw' or 'production_cost_per_h', got {c_sys!r}")
+        super().__init__(
+            in_keys=[c_sys, "overflow_mw", "imbalance_mw", "freq_dev_hz", "converged"], out_keys=["reward"]
+        )
         self.e1, self.e2, self.e3, self.e4 = e1, e2, e3, e4
         self.c_sys, self.variant = c_sys, variant
         self.freq_tolerance_hz = freq_tolerance_hz
@@ -74,7 +85,8 @@ class OverflowCost(_StepSignal):
     """Eq. 13's per-step cost: the number of monitored elements above their limit after the action.
 
     Written under ``"cost"`` (TorchRL's Safety-Gymnasium convention) in the reward spec beside
-    ``reward``, so that ``RewardSum`` sums it into ``episode_cost``. A diverged power flow costs ``diverged_cost`` (default: every monitored element).
+    ``reward``, so that ``RewardSum`` sums it into ``episode_cost``. A diverged power flow costs
+    ``diverged_cost`` (default: every monitored element).
     """
 
     def __init__(self, diverged_cost: float | None = None):
@@ -87,7 +99,9 @@ class OverflowCost(_StepSignal):
         return torch.where(td.get("converged"), count, torch.full_like(count, penalty))
 
     def transform_reward_spec(self, reward_spec: Composite) -> Composite:
-        reward_spec["cost"] = Unbounded(shape=reward_spec["reward"].shape, dtype=torch.float32, device=reward_spec.device)
+        reward_spec["cost"] = Unbounded(
+            shape=reward_spec["reward"].shape, dtype=torch.float32, device=reward_spec.device
+        )
         return reward_spec
 
 
@@ -95,6 +109,11 @@ def make_env(base_env, reward: dict | None = None, diverged_cost: float | None =
     """The standard stack: reward (eq. 22), cost (eq. 13), episode sums ``episode_reward``/``episode_cost``."""
     reward = dict(reward or {})
     reward.setdefault("freq_tolerance_hz", base_env.problem.freq_tolerance_hz)
-    return TransformedEnv(base_env, Compose(
-        FrequencyControlReward(**reward), OverflowCost(diverged_cost=diverged_cost),
-        RewardSum(in_keys=["reward", "cost"], out_keys=["episode_reward", "episode_cost"])))
+    return TransformedEnv(
+        base_env,
+        Compose(
+            FrequencyControlReward(**reward),
+            OverflowCost(diverged_cost=diverged_cost),
+            RewardSum(in_keys=["reward", "cost"], out_keys=["episode_reward", "episode_cost"]),
+        ),
+    )

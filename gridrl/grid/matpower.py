@@ -9,6 +9,7 @@ Besides the format, the reader checks what every later stage relies on: a finite
 "no limit" ``QMAX = Inf`` / ``QMIN = -Inf``); positive integer, unique bus numbers; bus types in
 {1, 2, 3, 4} with exactly one reference bus (type 3); integer bus numbers in ``gen`` and ``branch``.
 """
+
 from __future__ import annotations
 
 import re
@@ -32,14 +33,75 @@ _MIN_COLUMNS = {"bus": VMIN + 1, "gen": PMIN + 1, "branch": BR_STATUS + 1}
 
 # MATPOWER's column names (caseformat), for messages; OPF result columns included.
 COLUMN_NAMES = {
-    "bus": ("BUS_I", "BUS_TYPE", "PD", "QD", "GS", "BS", "BUS_AREA", "VM", "VA", "BASE_KV", "ZONE", "VMAX",
-            "VMIN", "LAM_P", "LAM_Q", "MU_VMAX", "MU_VMIN"),
-    "gen": ("GEN_BUS", "PG", "QG", "QMAX", "QMIN", "VG", "MBASE", "GEN_STATUS", "PMAX", "PMIN", "PC1", "PC2",
-            "QC1MIN", "QC1MAX", "QC2MIN", "QC2MAX", "RAMP_AGC", "RAMP_10", "RAMP_30", "RAMP_Q", "APF",
-            "MU_PMAX", "MU_PMIN", "MU_QMAX", "MU_QMIN"),
-    "branch": ("F_BUS", "T_BUS", "BR_R", "BR_X", "BR_B", "RATE_A", "RATE_B", "RATE_C", "TAP", "SHIFT",
-               "BR_STATUS", "ANGMIN", "ANGMAX", "PF", "QF", "PT", "QT", "MU_SF", "MU_ST", "MU_ANGMIN",
-               "MU_ANGMAX"),
+    "bus": (
+        "BUS_I",
+        "BUS_TYPE",
+        "PD",
+        "QD",
+        "GS",
+        "BS",
+        "BUS_AREA",
+        "VM",
+        "VA",
+        "BASE_KV",
+        "ZONE",
+        "VMAX",
+        "VMIN",
+        "LAM_P",
+        "LAM_Q",
+        "MU_VMAX",
+        "MU_VMIN",
+    ),
+    "gen": (
+        "GEN_BUS",
+        "PG",
+        "QG",
+        "QMAX",
+        "QMIN",
+        "VG",
+        "MBASE",
+        "GEN_STATUS",
+        "PMAX",
+        "PMIN",
+        "PC1",
+        "PC2",
+        "QC1MIN",
+        "QC1MAX",
+        "QC2MIN",
+        "QC2MAX",
+        "RAMP_AGC",
+        "RAMP_10",
+        "RAMP_30",
+        "RAMP_Q",
+        "APF",
+        "MU_PMAX",
+        "MU_PMIN",
+        "MU_QMAX",
+        "MU_QMIN",
+    ),
+    "branch": (
+        "F_BUS",
+        "T_BUS",
+        "BR_R",
+        "BR_X",
+        "BR_B",
+        "RATE_A",
+        "RATE_B",
+        "RATE_C",
+        "TAP",
+        "SHIFT",
+        "BR_STATUS",
+        "ANGMIN",
+        "ANGMAX",
+        "PF",
+        "QF",
+        "PT",
+        "QT",
+        "MU_SF",
+        "MU_ST",
+        "MU_ANGMIN",
+        "MU_ANGMAX",
+    ),
     "gencost": ("MODEL", "STARTUP", "SHUTDOWN", "NCOST"),
 }
 _CHECKED_BLOCKS = ("bus", "gen", "branch", "gencost")  # no NaN / Inf allowed in these
@@ -135,8 +197,10 @@ def read_matpower(path: str | Path) -> MatpowerCase:
             if i >= len(lines):
                 raise CaseFormatError(f"{path}:{start_line}: mpc.{name} = [ is never closed with ']'")
             if _ASSIGN.match(_strip_comment(lines[i])):
-                raise CaseFormatError(f"{path}:{start_line}: mpc.{name} = [ is never closed with ']' "
-                                      f"(line {i + 1} starts a new assignment)")
+                raise CaseFormatError(
+                    f"{path}:{start_line}: mpc.{name} = [ is never closed with ']' "
+                    f"(line {i + 1} starts a new assignment)"
+                )
             body.append(_strip_comment(lines[i]))
             i += 1
         body[-1] = body[-1].split("]", 1)[0]
@@ -189,7 +253,8 @@ def _check_finite(path: Path, block: str, m: np.ndarray, lines: list[int]) -> No
         extra = f" ({int(bad.sum()) - 1} more)" if bad.sum() > 1 else ""
         raise CaseFormatError(
             f"{_at(path, lines, row)}: mpc.{block} row {row + 1}, column {col + 1} ({column_name(block, col)}) "
-            f"is {float(m[row, col])!r}{extra}: NaN and Inf are not allowed (only gen QMAX = Inf / QMIN = -Inf)")
+            f"is {float(m[row, col])!r}{extra}: NaN and Inf are not allowed (only gen QMAX = Inf / QMIN = -Inf)"
+        )
 
 
 def _check_integer_column(path: Path, block: str, m: np.ndarray, lines: list[int], col: int, what: str) -> None:
@@ -197,8 +262,10 @@ def _check_integer_column(path: Path, block: str, m: np.ndarray, lines: list[int
     bad = np.flatnonzero((values != np.round(values)) | (values <= 0))
     if len(bad):
         row = int(bad[0])
-        raise CaseFormatError(f"{_at(path, lines, row)}: mpc.{block} row {row + 1}, column {col + 1} "
-                              f"({column_name(block, col)}): {what} must be a positive integer, got {float(values[row])!r}")
+        raise CaseFormatError(
+            f"{_at(path, lines, row)}: mpc.{block} row {row + 1}, column {col + 1} "
+            f"({column_name(block, col)}): {what} must be a positive integer, got {float(values[row])!r}"
+        )
 
 
 def _check_buses(path: Path, matrices: dict[str, np.ndarray], row_lines: dict[str, list[int]]) -> None:
@@ -216,22 +283,27 @@ def _check_buses(path: Path, matrices: dict[str, np.ndarray], row_lines: dict[st
         raise CaseFormatError(
             f"{_at(path, lines, int(rows[1]) - 1)}: mpc.bus: duplicate bus number(s) {dup[:10].tolist()}"
             f"{' ...' if len(dup) > 10 else ''} (bus {int(dup[0])} is in rows {rows.tolist()}); bus numbers "
-            "(BUS_I) must be unique")
+            "(BUS_I) must be unique"
+        )
     types = bus[:, BUS_TYPE]
     bad = np.flatnonzero(~np.isin(types, BUS_TYPES))
     if len(bad):
         row = int(bad[0])
         raise CaseFormatError(
             f"{_at(path, lines, row)}: mpc.bus row {row + 1} (bus {int(numbers[row])}), column {BUS_TYPE + 1} "
-            f"(BUS_TYPE): {float(types[row]):g} is not a bus type; use 1 (PQ), 2 (PV), 3 (reference) or 4 (isolated)")
+            f"(BUS_TYPE): {float(types[row]):g} is not a bus type; use 1 (PQ), 2 (PV), 3 (reference) or 4 (isolated)"
+        )
     ref = np.flatnonzero(types == REF_BUS_TYPE)
     if len(ref) == 0:
-        raise CaseFormatError(f"{path}: mpc.bus has no reference bus (BUS_TYPE 3); exactly one is needed "
-                              "(the slack of the power flow and the angle reference)")
+        raise CaseFormatError(
+            f"{path}: mpc.bus has no reference bus (BUS_TYPE 3); exactly one is needed "
+            "(the slack of the power flow and the angle reference)"
+        )
     if len(ref) > 1:
         raise CaseFormatError(
             f"{_at(path, lines, int(ref[1]))}: mpc.bus has {len(ref)} reference buses (BUS_TYPE 3): buses "
-            f"{numbers[ref[:10]].tolist()}; exactly one is needed (make the others type 2, PV)")
+            f"{numbers[ref[:10]].tolist()}; exactly one is needed (make the others type 2, PV)"
+        )
 
 
 def _parse_matrix(path: Path, name: str, first_line: int, body: list[str]) -> tuple[np.ndarray, list[int]]:

@@ -3,6 +3,7 @@
 Everything is indexed in the case file's row order (bus rows, gen rows, branch rows); bus
 *numbers* (MATPOWER's BUS_I) appear only in names and in the overlay files.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -19,9 +20,9 @@ from gridrl.grid.matpower import (
     GEN_STATUS,
     ISOLATED_BUS_TYPE,
     PD,
+    PG,
     PMAX,
     PMIN,
-    PG,
     QD,
     RATE_A,
     T_BUS,
@@ -279,8 +280,9 @@ class Grid:
         """(n_branch,) bool: in-service branches whose outage would island active buses."""
         cached = self.__dict__.get("_islanding_cache")
         if cached is None:
-            cached = islanding_branch_mask(self.n_bus, self.branch_from_bus, self.branch_to_bus,
-                                           self.branch_in_service, self.bus_active)
+            cached = islanding_branch_mask(
+                self.n_bus, self.branch_from_bus, self.branch_to_bus, self.branch_in_service, self.bus_active
+            )
             cached.setflags(write=False)
             object.__setattr__(self, "_islanding_cache", cached)
         return cached

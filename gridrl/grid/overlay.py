@@ -1,12 +1,13 @@
 """``load_grid``: a MATPOWER case plus its YAML overlay, validated before any work starts."""
+
 from __future__ import annotations
 
 import math
 import numbers
 import re
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from collections.abc import Sequence
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 import yaml
@@ -16,15 +17,33 @@ from scipy.sparse.csgraph import connected_components
 from gridrl.errors import InputError
 from gridrl.grid.matpower import BUS_AREA, BUS_TYPE, ISOLATED_BUS_TYPE, PD, PMAX, QD, _one_line, read_matpower
 from gridrl.grid.model import (
-    Grid, HvdcInfeed, LimitRule, MonitoredElement, ScenarioConfig, islanding_branch_mask,
+    Grid,
+    HvdcInfeed,
+    LimitRule,
+    MonitoredElement,
+    ScenarioConfig,
+    islanding_branch_mask,
 )
 
 PACKAGE_DATA = Path(__file__).parent / "data"
 BUNDLED_OVERLAYS = Path(__file__).resolve().parents[1] / "conf" / "grid"  # package data; Hydra group "grid"
 
 _TOP_KEYS = {
-    "name", "case", "frequency_hz", "areas", "droop_pu", "load_damping", "hvdc", "hvdc_displaces",
-    "monitored", "limits", "plants", "controllable_loads", "scenario", "description", "source",
+    "name",
+    "case",
+    "frequency_hz",
+    "areas",
+    "droop_pu",
+    "load_damping",
+    "hvdc",
+    "hvdc_displaces",
+    "monitored",
+    "limits",
+    "plants",
+    "controllable_loads",
+    "scenario",
+    "description",
+    "source",
 }
 
 
@@ -50,8 +69,17 @@ def _short(value: Any, limit: int = 80) -> str:
     return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
-def _number(where: str, key: str, value: Any, *, integer: bool = False, low: float | None = None,
-            high: float | None = None, low_open: bool = False, high_open: bool = False) -> Any:
+def _number(
+    where: str,
+    key: str,
+    value: Any,
+    *,
+    integer: bool = False,
+    low: float | None = None,
+    high: float | None = None,
+    low_open: bool = False,
+    high_open: bool = False,
+) -> Any:
     """``value`` as a finite float (an int when ``integer``) within the bounds, else a GridConfigError
     naming ``where`` and ``key``. Numbers and numeric strings ("1e3") pass; booleans, None, lists do not."""
     num: float | None = None
@@ -90,8 +118,9 @@ def _mapping(where: str, key: str, value: Any, allowed: set[str] | None = None) 
     if allowed is not None:
         unknown = set(value) - allowed
         if unknown:
-            raise GridConfigError(f"{where}: {key}: unknown key(s) {sorted(map(str, unknown))}; "
-                                  f"allowed: {sorted(allowed)}")
+            raise GridConfigError(
+                f"{where}: {key}: unknown key(s) {sorted(map(str, unknown))}; allowed: {sorted(allowed)}"
+            )
     return dict(value)
 
 
@@ -114,8 +143,9 @@ def available_grids() -> list[str]:
     return sorted(p.stem for p in BUNDLED_OVERLAYS.glob("*.yaml"))
 
 
-def load_grid(name_or_path: str | Path, overlay: str | Path | Mapping[str, Any] | None = None, *,
-              require_hvdc: bool = True) -> Grid:
+def load_grid(
+    name_or_path: str | Path, overlay: str | Path | Mapping[str, Any] | None = None, *, require_hvdc: bool = True
+) -> Grid:
     """Load a grid by bundled name (``"ieee39"``), overlay path, or MATPOWER ``.m`` path.
 
     Args:
@@ -147,8 +177,10 @@ def load_grid(name_or_path: str | Path, overlay: str | Path | Mapping[str, Any] 
         if overlay is None:
             overlay = BUNDLED_OVERLAYS / f"{text}.yaml"
     else:
-        raise GridConfigError(f"unknown grid {text!r}; available: {', '.join(available_grids())} "
-                              "(or give a path to a MATPOWER .m file or an overlay .yaml)")
+        raise GridConfigError(
+            f"unknown grid {text!r}; available: {', '.join(available_grids())} "
+            "(or give a path to a MATPOWER .m file or an overlay .yaml)"
+        )
     overlay_path: Path | None = None
     if isinstance(overlay, Mapping):
         given = dict(overlay)
@@ -161,7 +193,9 @@ def load_grid(name_or_path: str | Path, overlay: str | Path | Mapping[str, Any] 
         except yaml.YAMLError as exc:
             mark = getattr(exc, "problem_mark", None)
             at = f":{mark.line + 1}" if mark is not None else ""
-            raise GridConfigError(f"{overlay_path}{at}: not valid YAML: {getattr(exc, 'problem', None) or exc}") from None
+            raise GridConfigError(
+                f"{overlay_path}{at}: not valid YAML: {getattr(exc, 'problem', None) or exc}"
+            ) from None
         given = {} if given is None else given
         if not isinstance(given, dict):
             raise GridConfigError(f"{overlay_path}: the overlay must be a mapping of keys, got {_short(given)}")
@@ -171,8 +205,10 @@ def load_grid(name_or_path: str | Path, overlay: str | Path | Mapping[str, Any] 
         where = str(overlay_path) if overlay_path else f"overlay of {given.get('name', case_file.stem)}"
         named = _resolve_case(where, given["case"], overlay_path)
         if named.resolve() != case_file.resolve():
-            raise GridConfigError(f"{where}: case: {given['case']!r} is {named}, but load_grid was given {case_file}; "
-                                  "drop 'case' from the overlay or load the overlay itself")
+            raise GridConfigError(
+                f"{where}: case: {given['case']!r} is {named}, but load_grid was given {case_file}; "
+                "drop 'case' from the overlay or load the overlay itself"
+            )
         given = {k: v for k, v in given.items() if k != "case"}
     data.update(given)
     return _build_grid(data, overlay_path, require_hvdc=require_hvdc, case_file_given=case_file is not None)
@@ -209,8 +245,9 @@ def build_grid(data: Mapping[str, Any], overlay_path: Path | None = None, *, req
     return _build_grid(data, overlay_path, require_hvdc=require_hvdc, case_file_given=False)
 
 
-def _build_grid(data: Mapping[str, Any], overlay_path: Path | str | None, *, require_hvdc: bool,
-                case_file_given: bool) -> Grid:
+def _build_grid(
+    data: Mapping[str, Any], overlay_path: Path | str | None, *, require_hvdc: bool, case_file_given: bool
+) -> Grid:
     overlay_path = Path(overlay_path) if overlay_path is not None else None
     if not isinstance(data, Mapping):
         raise GridConfigError(f"{overlay_path or 'overlay'}: the overlay must be a mapping of keys, got {_short(data)}")
@@ -235,11 +272,15 @@ def _build_grid(data: Mapping[str, Any], overlay_path: Path | str | None, *, req
         for key in ("bus", "p_mw"):
             if key not in h:
                 raise GridConfigError(f"{where}: {item}: missing key {key!r}")
-        hvdc_specs.append(dict(
-            item=item, name=str(h.get("name", f"hvdc{i}")),
-            bus=_number(where, f"{item}.bus", h["bus"], integer=True),
-            p_mw=_number(where, f"{item}.p_mw", h["p_mw"], low=0, low_open=True),
-            poles=_number(where, f"{item}.poles", h.get("poles", 2), integer=True, low=1)))
+        hvdc_specs.append(
+            dict(
+                item=item,
+                name=str(h.get("name", f"hvdc{i}")),
+                bus=_number(where, f"{item}.bus", h["bus"], integer=True),
+                p_mw=_number(where, f"{item}.p_mw", h["p_mw"], low=0, low_open=True),
+                poles=_number(where, f"{item}.poles", h.get("poles", 2), integer=True, low=1),
+            )
+        )
     seen: dict[str, str] = {}
     for h in hvdc_specs:
         if h["name"] in seen:
@@ -252,13 +293,19 @@ def _build_grid(data: Mapping[str, Any], overlay_path: Path | str | None, *, req
     limits_spec = _mapping(where, "limits", data.get("limits") or {"rule": "nominal_plus_margin", "margin_mw": 100.0})
     rule_kind = limits_spec.pop("rule", None)
     if rule_kind not in ("nominal_plus_margin", "rating"):
-        raise GridConfigError(f"{where}: limits.rule must be 'nominal_plus_margin' or 'rating', got {_short(rule_kind)}")
+        raise GridConfigError(
+            f"{where}: limits.rule must be 'nominal_plus_margin' or 'rating', got {_short(rule_kind)}"
+        )
     unknown = set(limits_spec) - (_LIMIT_KEYS - {"rule"})
     if unknown:
-        raise GridConfigError(f"{where}: limits: unknown key(s) {sorted(map(str, unknown))}; allowed: {sorted(_LIMIT_KEYS)}")
-    limit_rule = LimitRule(kind=rule_kind,
-                           margin_mw=_number(where, "limits.margin_mw", limits_spec.get("margin_mw", 0.0), low=0),
-                           scale=_number(where, "limits.scale", limits_spec.get("scale", 1.0), low=0, low_open=True))
+        raise GridConfigError(
+            f"{where}: limits: unknown key(s) {sorted(map(str, unknown))}; allowed: {sorted(_LIMIT_KEYS)}"
+        )
+    limit_rule = LimitRule(
+        kind=rule_kind,
+        margin_mw=_number(where, "limits.margin_mw", limits_spec.get("margin_mw", 0.0), low=0),
+        scale=_number(where, "limits.scale", limits_spec.get("scale", 1.0), low=0, low_open=True),
+    )
 
     cl = _mapping(where, "controllable_loads", data.get("controllable_loads"), _CONTROLLABLE_KEYS)
     max_shed = _number(where, "controllable_loads.max_shed_fraction", cl.get("max_shed_fraction", 0.1), low=0, high=1)
@@ -266,15 +313,21 @@ def _build_grid(data: Mapping[str, Any], overlay_path: Path | str | None, *, req
     sc = _mapping(where, "scenario", data.get("scenario"), _SCENARIO_KEYS)
     load_scale = sc.get("load_scale", [0.9, 1.1])
     if not _is_list(load_scale) or len(load_scale) != 2:
-        raise GridConfigError(f"{where}: scenario.load_scale: expected [low, high], two numbers with 0 < low <= high, "
-                              f"got {_short(load_scale)}")
+        raise GridConfigError(
+            f"{where}: scenario.load_scale: expected [low, high], two numbers with 0 < low <= high, "
+            f"got {_short(load_scale)}"
+        )
     low, high = (_number(where, f"scenario.load_scale[{k}]", v, low=0, low_open=True) for k, v in enumerate(load_scale))
     if low > high:
-        raise GridConfigError(f"{where}: scenario.load_scale: expected [low, high] with low <= high, got {_short(load_scale)}")
-    monopole_probability = _number(where, "scenario.monopole_probability", sc.get("monopole_probability", 0.5),
-                                   low=0, high=1)
-    line_outage_probability = _number(where, "scenario.line_outage_probability",
-                                      sc.get("line_outage_probability", 0.0), low=0, high=1)
+        raise GridConfigError(
+            f"{where}: scenario.load_scale: expected [low, high] with low <= high, got {_short(load_scale)}"
+        )
+    monopole_probability = _number(
+        where, "scenario.monopole_probability", sc.get("monopole_probability", 0.5), low=0, high=1
+    )
+    line_outage_probability = _number(
+        where, "scenario.line_outage_probability", sc.get("line_outage_probability", 0.0), low=0, high=1
+    )
     outage_specs = _list(where, "scenario.outage_candidates", sc.get("outage_candidates"))
 
     monitored_spec = _mapping(where, "monitored", data.get("monitored"), _MONITORED_KEYS)
@@ -297,8 +350,10 @@ def _build_grid(data: Mapping[str, Any], overlay_path: Path | str | None, *, req
         raise GridConfigError(f"{where}: areas must be 'case' or a mapping area -> bus list, got {_short(areas_spec)}")
     plants_spec = data.get("plants", "per_bus")
     if not (plants_spec in (None, "per_bus") or isinstance(plants_spec, Mapping)):
-        raise GridConfigError(f"{where}: plants must be 'per_bus' or a mapping name -> generator rows (1-based), "
-                              f"got {_short(plants_spec)}")
+        raise GridConfigError(
+            f"{where}: plants must be 'per_bus' or a mapping name -> generator rows (1-based), "
+            f"got {_short(plants_spec)}"
+        )
 
     # ------------------------------------------------------------------ 2. the case
     case_path = _resolve_case(where, data.get("case"), overlay_path)
@@ -359,8 +414,9 @@ def _build_grid(data: Mapping[str, Any], overlay_path: Path | str | None, *, req
 
     def find_branch(item: str, spec) -> tuple[int, int]:
         if not _is_list(spec) or len(spec) not in (2, 3):
-            raise GridConfigError(f"{where}: {item}: a branch is [from_bus, to_bus] or [from_bus, to_bus, circuit], "
-                                  f"got {_short(spec)}")
+            raise GridConfigError(
+                f"{where}: {item}: a branch is [from_bus, to_bus] or [from_bus, to_bus, circuit], got {_short(spec)}"
+            )
         f = _number(where, f"{item}[0]", spec[0], integer=True)
         t = _number(where, f"{item}[1]", spec[1], integer=True)
         circuit = _number(where, f"{item}[2]", spec[2], integer=True, low=1) if len(spec) == 3 else 1
@@ -386,9 +442,14 @@ def _build_grid(data: Mapping[str, Any], overlay_path: Path | str | None, *, req
         found = [find_branch(f"monitored.ties[{i}]", s) for i, s in enumerate(ties_spec)]
         tie_rows, tie_signs = [r for r, _ in found], [1] * len(found)
     for row, sign in zip(tie_rows, tie_signs):
-        monitored.append(MonitoredElement(
-            name=f"tie_{bus_numbers[f_rows[row]]}_{bus_numbers[t_rows[row]]}", kind="tie",
-            branches=np.array([row]), signs=np.array([sign])))
+        monitored.append(
+            MonitoredElement(
+                name=f"tie_{bus_numbers[f_rows[row]]}_{bus_numbers[t_rows[row]]}",
+                kind="tie",
+                branches=np.array([row]),
+                signs=np.array([sign]),
+            )
+        )
     for fg in flowgate_specs:
         item = f"flowgate {fg['name']!r}"
         if "into_area" in fg:
@@ -398,17 +459,24 @@ def _build_grid(data: Mapping[str, Any], overlay_path: Path | str | None, *, req
             rows = [r for r in tie_branches if area in (bus_area[f_rows[r]], bus_area[t_rows[r]])]
             signs = [1 if bus_area[t_rows[r]] == area else -1 for r in rows]
         else:
-            found = [find_branch(f"{item}.branches[{j}]", s)
-                     for j, s in enumerate(_list(where, f"{item}.branches", fg.get("branches")))]
+            found = [
+                find_branch(f"{item}.branches[{j}]", s)
+                for j, s in enumerate(_list(where, f"{item}.branches", fg.get("branches")))
+            ]
             rows, signs = [r for r, _ in found], [s for _, s in found]
         if not rows:
             raise GridConfigError(f"{where}: {item} has no branches")
         out_of_service = [r for r in rows if not in_service[r]]
         if out_of_service:
             raise GridConfigError(f"{where}: {item}: {branch_label(out_of_service[0])} is out of service in the case")
-        monitored.append(MonitoredElement(name=str(fg["name"]), kind="flowgate",
-                                          branches=np.asarray(rows, dtype=np.int64),
-                                          signs=np.asarray(signs, dtype=np.float64)))
+        monitored.append(
+            MonitoredElement(
+                name=str(fg["name"]),
+                kind="flowgate",
+                branches=np.asarray(rows, dtype=np.int64),
+                signs=np.asarray(signs, dtype=np.float64),
+            )
+        )
     if not monitored:
         raise GridConfigError(f"{where}: nothing is monitored (no tie-lines and no flowgates)")
 
@@ -423,8 +491,9 @@ def _build_grid(data: Mapping[str, Any], overlay_path: Path | str | None, *, req
         raise GridConfigError(f"{case_path}: generator row {int(np.argmin(gen_rows_bus)) + 1} sits on an unknown bus")
     gen_on = case.gen[:, 7] > 0
     if not np.any(gen_on & (case.gen[:, PMAX] > 0)):
-        raise GridConfigError(f"{case_path}: mpc.gen: no in-service generator with PMAX > 0 (nothing could take "
-                              "up an imbalance)")
+        raise GridConfigError(
+            f"{case_path}: mpc.gen: no in-service generator with PMAX > 0 (nothing could take up an imbalance)"
+        )
     if plants_spec in (None, "per_bus"):
         plant_buses = sorted(set(gen_rows_bus[gen_on].tolist()))
         plants = tuple(np.flatnonzero(gen_on & (gen_rows_bus == b)) for b in plant_buses)
@@ -434,8 +503,9 @@ def _build_grid(data: Mapping[str, Any], overlay_path: Path | str | None, *, req
         for pname, gens in plants_spec.items():
             item = f"plants.{pname}"
             gens = list(gens) if _is_list(gens) else [gens]
-            rows = np.asarray([_number(where, f"{item}[{j}]", g, integer=True) - 1 for j, g in enumerate(gens)],
-                              dtype=np.int64)  # 1-based gen rows in the overlay
+            rows = np.asarray(
+                [_number(where, f"{item}[{j}]", g, integer=True) - 1 for j, g in enumerate(gens)], dtype=np.int64
+            )  # 1-based gen rows in the overlay
             bad = [g for g in rows if g < 0 or g >= len(case.gen)]
             if bad:
                 raise GridConfigError(f"{where}: {item}: unknown generator row {bad[0] + 1}")
@@ -447,8 +517,10 @@ def _build_grid(data: Mapping[str, Any], overlay_path: Path | str | None, *, req
         plants, plant_names = tuple(plants_list), tuple(names)
     if isinstance(droop_values, list):
         if len(droop_values) != len(case.gen):
-            raise GridConfigError(f"{where}: droop_pu: expected a positive number or one per generator "
-                                  f"({len(case.gen)} in {case_path.name}), got a list of {len(droop_values)}")
+            raise GridConfigError(
+                f"{where}: droop_pu: expected a positive number or one per generator "
+                f"({len(case.gen)} in {case_path.name}), got a list of {len(droop_values)}"
+            )
         gen_droop = np.asarray(droop_values, dtype=float)
     else:
         gen_droop = np.full(len(case.gen), droop_values)
@@ -456,16 +528,24 @@ def _build_grid(data: Mapping[str, Any], overlay_path: Path | str | None, *, req
     load_bus = np.flatnonzero((case.bus[:, PD] != 0) | (case.bus[:, QD] != 0))
 
     # HVDC infeeds
-    hvdc = [HvdcInfeed(name=h["name"], bus=int(bus_rows(f"{h['item']}.bus", [h["bus"]])[0]), p_mw=h["p_mw"],
-                       poles=h["poles"]) for h in hvdc_specs]
+    hvdc = [
+        HvdcInfeed(
+            name=h["name"], bus=int(bus_rows(f"{h['item']}.bus", [h["bus"]])[0]), p_mw=h["p_mw"], poles=h["poles"]
+        )
+        for h in hvdc_specs
+    ]
     if not hvdc and require_hvdc:
-        fix = ("no HVDC infeed: the disturbance is an HVDC block, so the overlay must list at least one under "
-               f"'hvdc:' (e.g. {_HVDC_EXAMPLE})")
+        fix = (
+            "no HVDC infeed: the disturbance is an HVDC block, so the overlay must list at least one under "
+            f"'hvdc:' (e.g. {_HVDC_EXAMPLE})"
+        )
         if overlay_path is not None:
             message = f"{overlay_path}: hvdc: {fix}"
         elif case_file_given:
-            message = (f"{case_path}: {fix}; write it in {case_path.with_suffix('.yaml').name} next to the case "
-                       "or pass overlay=...")
+            message = (
+                f"{case_path}: {fix}; write it in {case_path.with_suffix('.yaml').name} next to the case "
+                "or pass overlay=..."
+            )
         else:
             message = f"{where}: hvdc: {fix}"
         raise GridConfigError(message + " (require_hvdc=False builds a grid without one, for power-flow work only)")
@@ -475,7 +555,8 @@ def _build_grid(data: Mapping[str, Any], overlay_path: Path | str | None, *, req
         if h.p_mw > reserve_mw:
             raise GridConfigError(
                 f"{where}: HVDC infeed {h.name!r} ({h.p_mw:.0f} MW) is larger than the system's reserve "
-                f"({reserve_mw:.0f} MW): its bipole block could never be covered")
+                f"({reserve_mw:.0f} MW): its bipole block could never be covered"
+            )
 
     # controllable loads
     cl_buses = cl.get("buses", "none")
@@ -506,11 +587,15 @@ def _build_grid(data: Mapping[str, Any], overlay_path: Path | str | None, *, req
                 raise GridConfigError(f"{where}: {item}: {label} is out of service in the case")
             if row in monitored_rows:
                 m = monitored_rows[row]
-                raise GridConfigError(f"{where}: {item}: {label} is monitored ({m.kind} {m.name!r}); a monitored "
-                                      "element's own outage is not a candidate")
+                raise GridConfigError(
+                    f"{where}: {item}: {label} is monitored ({m.kind} {m.name!r}); a monitored "
+                    "element's own outage is not a candidate"
+                )
             if islanding[row]:
-                raise GridConfigError(f"{where}: {item}: {label}: its outage islands the network "
-                                      f"({_cut_off(n_bus, f_rows, t_rows, in_service, active_bus, row, bus_numbers)})")
+                raise GridConfigError(
+                    f"{where}: {item}: {label}: its outage islands the network "
+                    f"({_cut_off(n_bus, f_rows, t_rows, in_service, active_bus, row, bus_numbers)})"
+                )
             outage_candidates.append(int(row))
         if line_outage_probability > 0 and not outage_candidates:
             free = in_service & ~islanding
@@ -518,16 +603,36 @@ def _build_grid(data: Mapping[str, Any], overlay_path: Path | str | None, *, req
             if not free.any():
                 raise GridConfigError(
                     f"{where}: scenario.line_outage_probability is {line_outage_probability:g} but no branch can be "
-                    "taken out (every in-service branch is monitored or its outage islands the network)")
-    scenario = ScenarioConfig(load_scale_low=low, load_scale_high=high, monopole_probability=monopole_probability,
-                              line_outage_probability=line_outage_probability,
-                              outage_candidates=tuple(outage_candidates))
+                    "taken out (every in-service branch is monitored or its outage islands the network)"
+                )
+    scenario = ScenarioConfig(
+        load_scale_low=low,
+        load_scale_high=high,
+        monopole_probability=monopole_probability,
+        line_outage_probability=line_outage_probability,
+        outage_candidates=tuple(outage_candidates),
+    )
     return Grid(
-        name=name, case_path=case.path, overlay_path=overlay_path.resolve() if overlay_path else None, case=case,
-        frequency_hz=frequency_hz, bus_area=bus_area, areas=areas, load_bus=load_bus,
-        tie_branches=tie_branches, monitored=tuple(monitored), limit_rule=limit_rule, hvdc=tuple(hvdc),
-        hvdc_displaces=displaces, plants=plants, plant_names=plant_names, controllable_loads=controllable,
-        max_shed_fraction=max_shed, gen_droop_pu=gen_droop, load_damping=load_damping, scenario=scenario,
+        name=name,
+        case_path=case.path,
+        overlay_path=overlay_path.resolve() if overlay_path else None,
+        case=case,
+        frequency_hz=frequency_hz,
+        bus_area=bus_area,
+        areas=areas,
+        load_bus=load_bus,
+        tie_branches=tie_branches,
+        monitored=tuple(monitored),
+        limit_rule=limit_rule,
+        hvdc=tuple(hvdc),
+        hvdc_displaces=displaces,
+        plants=plants,
+        plant_names=plant_names,
+        controllable_loads=controllable,
+        max_shed_fraction=max_shed,
+        gen_droop_pu=gen_droop,
+        load_damping=load_damping,
+        scenario=scenario,
     )
 
 

@@ -6,7 +6,7 @@ from gridrl.objectives.lagrange import (
     LagrangeMultiplier,
     PIDLagrangeMultiplier,
 )
-from gridrl.objectives.sac_lagrangian import discounted_cost_limit, SACLagrangianLoss
+from gridrl.objectives.sac_lagrangian import SACLagrangianLoss, discounted_cost_limit
 
 __all__ = [
     "FixedLagrangeMultiplier",

@@ -24,7 +24,7 @@ checkpoint it.
 from __future__ import annotations
 
 import torch
-from torch import nn, Tensor
+from torch import Tensor, nn
 
 __all__ = [
     "LagrangeMultiplier",
@@ -210,9 +210,7 @@ class PIDLagrangeMultiplier(LagrangeMultiplier):
     @torch.no_grad()
     def step(self, violation: Tensor) -> None:
         error = violation.detach().to(self.multiplier).reshape(())
-        self.integral.copy_(
-            (self.integral + self.ki * error).clamp(min=0.0, max=self.max_value)
-        )
+        self.integral.copy_((self.integral + self.ki * error).clamp(min=0.0, max=self.max_value))
         derivative = torch.where(
             self.has_previous,
             (error - self.previous_violation).clamp(min=0.0),
@@ -221,9 +219,7 @@ class PIDLagrangeMultiplier(LagrangeMultiplier):
         self.previous_violation.copy_(error)
         self.has_previous.fill_(True)
         self.multiplier.copy_(
-            (self.kp * error + self.integral + self.kd * derivative).clamp(
-                min=0.0, max=self.max_value
-            )
+            (self.kp * error + self.integral + self.kd * derivative).clamp(min=0.0, max=self.max_value)
         )
 
     def extra_repr(self) -> str:

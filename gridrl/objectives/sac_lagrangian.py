@@ -7,12 +7,11 @@ from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDict, TensorDictBase, TensorDictParams
-from tensordict.nn import dispatch, ProbabilisticTensorDictSequential, TensorDictModule
+from tensordict.nn import ProbabilisticTensorDictSequential, TensorDictModule, dispatch
 from tensordict.utils import NestedKey
 from torch import Tensor
-
 from torchrl.envs.utils import ExplorationType, set_exploration_type
-from torchrl.objectives.sac import compute_rsample_log_prob, SACLoss
+from torchrl.objectives.sac import SACLoss, compute_rsample_log_prob
 from torchrl.objectives.utils import _cache_values, _vmap_func, distance_loss
 
 from gridrl.objectives.lagrange import (
@@ -233,9 +232,7 @@ class SACLagrangianLoss(SACLoss):
         if num_cost_qvalue_nets < 1:
             raise ValueError(f"num_cost_qvalue_nets must be >= 1, got {num_cost_qvalue_nets}.")
         if cost_estimate not in COST_ESTIMATES:
-            raise ValueError(
-                f"cost_estimate must be one of {COST_ESTIMATES}, got {cost_estimate!r}."
-            )
+            raise ValueError(f"cost_estimate must be one of {COST_ESTIMATES}, got {cost_estimate!r}.")
         if episode_cost_window < 1:
             raise ValueError(f"episode_cost_window must be >= 1, got {episode_cost_window}.")
         multiplier = self._make_multiplier(
@@ -257,9 +254,7 @@ class SACLagrangianLoss(SACLoss):
         device = self.log_alpha.device
         self.register_buffer("cost_limit", torch.tensor(float(cost_limit), device=device))
         self.register_buffer("_episode_costs", torch.zeros(episode_cost_window, device=device))
-        self.register_buffer(
-            "_num_recorded_episodes", torch.zeros((), dtype=torch.long, device=device)
-        )
+        self.register_buffer("_num_recorded_episodes", torch.zeros((), dtype=torch.long, device=device))
         self.lagrange_multiplier = multiplier.to(device)
 
         self._owns_cost_qvalue_network = cost_qvalue_network is None
@@ -358,17 +353,13 @@ class SACLagrangianLoss(SACLoss):
         """Discount of the loss's value estimator, shared by the reward and cost critics."""
         gamma = getattr(self.value_estimator, "gamma", None)
         if gamma is None:
-            raise AttributeError(
-                f"The value estimator {type(self.value_estimator).__name__} has no gamma."
-            )
+            raise AttributeError(f"The value estimator {type(self.value_estimator).__name__} has no gamma.")
         return torch.as_tensor(gamma)
 
     @property
     def cost_limit_discounted(self) -> Tensor:
         r""":math:`\bar C = \frac{1 - \gamma^T}{1 - \gamma} \bar c` (scalar tensor)."""
-        limit = discounted_cost_limit(
-            float(self.cost_limit), self.cost_horizon, float(self.discount)
-        )
+        limit = discounted_cost_limit(float(self.cost_limit), self.cost_horizon, float(self.discount))
         return torch.tensor(limit, dtype=self.cost_limit.dtype, device=self.cost_limit.device)
 
     @property
@@ -443,8 +434,9 @@ class SACLagrangianLoss(SACLoss):
             ``"cost_qvalue"`` (:math:`\max_j Q_c^j(s, \tilde a)`, shape ``B``), both detached.
         """
         weights = self._maybe_get_priority_weight(tensordict)
-        with set_exploration_type(ExplorationType.RANDOM), self.actor_network_params.to_module(
-            self.actor_network, preserve_module_state=False
+        with (
+            set_exploration_type(ExplorationType.RANDOM),
+            self.actor_network_params.to_module(self.actor_network, preserve_module_state=False),
         ):
             dist = self.actor_network.get_dist(tensordict)
             a_reparm, log_prob = compute_rsample_log_prob(dist)
@@ -457,9 +449,7 @@ class SACLagrangianLoss(SACLoss):
         td_qc = tensordict.select(*self.cost_qvalue_network.in_keys, strict=False)
         td_qc.set(self.tensor_keys.action, a_reparm)
         td_qc = self._vmap_cost_qnetworkN0(td_qc, self._cached_detached_cost_qvalue_params)
-        max_cost_qvalue = (
-            td_qc.get(self.tensor_keys.state_action_cost_value).max(0)[0].squeeze(-1)
-        )
+        max_cost_qvalue = td_qc.get(self.tensor_keys.state_action_cost_value).max(0)[0].squeeze(-1)
         if log_prob.shape != min_qvalue.shape or log_prob.shape != max_cost_qvalue.shape:
             raise RuntimeError(
                 f"Losses shape mismatch: {log_prob.shape}, {min_qvalue.shape} and {max_cost_qvalue.shape}"
@@ -477,10 +467,9 @@ class SACLagrangianLoss(SACLoss):
     def _compute_cost_target(self, tensordict: TensorDictBase) -> Tensor:
         with torch.no_grad():
             next_tensordict = tensordict.get("next").copy()
-            with set_exploration_type(
-                ExplorationType.RANDOM
-            ), self.actor_network_params.to_module(
-                self.actor_network, preserve_module_state=False
+            with (
+                set_exploration_type(ExplorationType.RANDOM),
+                self.actor_network_params.to_module(self.actor_network, preserve_module_state=False),
             ):
                 next_dist = self.actor_network.get_dist(next_tensordict)
                 next_action, _ = compute_rsample_log_prob(next_dist)
@@ -489,19 +478,11 @@ class SACLagrangianLoss(SACLoss):
                 next_tensordict.select(*self.cost_qvalue_network.in_keys, strict=False),
                 self.target_cost_qvalue_network_params,
             )
-            next_cost_value = (
-                next_tensordict.get(self.tensor_keys.state_action_cost_value).max(0)[0]
-            )
-            cost = self._as_column(
-                tensordict["next", self.tensor_keys.cost], next_cost_value
-            )
-            terminated = self._as_column(
-                tensordict["next", self.tensor_keys.terminated], next_cost_value
-            )
+            next_cost_value = next_tensordict.get(self.tensor_keys.state_action_cost_value).max(0)[0]
+            cost = self._as_column(tensordict["next", self.tensor_keys.cost], next_cost_value)
+            terminated = self._as_column(tensordict["next", self.tensor_keys.terminated], next_cost_value)
             # where, not multiplication: terminal next-states may hold non-finite values.
-            bootstrap = torch.where(
-                terminated.bool(), torch.zeros_like(next_cost_value), next_cost_value
-            )
+            bootstrap = torch.where(terminated.bool(), torch.zeros_like(next_cost_value), next_cost_value)
             gamma = self.discount.to(next_cost_value)
             return (cost.to(next_cost_value) + gamma * bootstrap).squeeze(-1)
 
@@ -519,9 +500,7 @@ class SACLagrangianLoss(SACLoss):
             self.cost_qvalue_network_params,
         )
         prediction = td_qc.get(self.tensor_keys.state_action_cost_value).squeeze(-1)
-        loss = distance_loss(
-            prediction, target.expand_as(prediction), loss_function=self.loss_function
-        ).sum(0)
+        loss = distance_loss(prediction, target.expand_as(prediction), loss_function=self.loss_function).sum(0)
         loss = self._reduce_loss(loss, tensordict=tensordict, weights=weights)
         return loss, {"td_error": (prediction - target).abs().detach().max(0)[0]}
 

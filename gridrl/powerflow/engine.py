@@ -13,6 +13,7 @@ converter's own dynamics play no part in the problem and blocking is a change of
 The solver is lightsim2grid's Newton-Raphson (KLU) through ``ScenarioSweepCPP``, which solves many
 rows (snapshots) in one call on ``n_threads`` OS threads; a single solve is a one-row batch.
 """
+
 from __future__ import annotations
 
 import warnings
@@ -51,7 +52,7 @@ class PowerFlowInputs:
     def batch_size(self) -> int:
         return self.load_p_mw.shape[0]
 
-    def rows(self, index) -> "PowerFlowInputs":
+    def rows(self, index) -> PowerFlowInputs:
         return PowerFlowInputs(**{f.name: getattr(self, f.name)[index] for f in fields(self)})
 
 
@@ -95,12 +96,14 @@ class PowerFlowResult:
     def batch_size(self) -> int:
         return self.converged.shape[0]
 
-    def rows(self, index) -> "PowerFlowResult":
+    def rows(self, index) -> PowerFlowResult:
         return PowerFlowResult(**{f.name: getattr(self, f.name)[index] for f in fields(self)})
 
     @staticmethod
-    def concatenate(parts: list["PowerFlowResult"]) -> "PowerFlowResult":
-        return PowerFlowResult(**{f.name: np.concatenate([getattr(p, f.name) for p in parts]) for f in fields(PowerFlowResult)})
+    def concatenate(parts: list[PowerFlowResult]) -> PowerFlowResult:
+        return PowerFlowResult(
+            **{f.name: np.concatenate([getattr(p, f.name) for p in parts]) for f in fields(PowerFlowResult)}
+        )
 
 
 class PowerFlowEngine:
@@ -114,8 +117,9 @@ class PowerFlowEngine:
             (used to cross-check against other engines).
     """
 
-    def __init__(self, grid: Grid, n_threads: int = 1, tol: float = 1e-8, max_iter: int = 20,
-                 primary_response: bool = True):
+    def __init__(
+        self, grid: Grid, n_threads: int = 1, tol: float = 1e-8, max_iter: int = 20, primary_response: bool = True
+    ):
         self.grid = grid
         self.n_threads = int(n_threads)
         self.tol = float(tol)
@@ -124,8 +128,9 @@ class PowerFlowEngine:
         case = grid.case
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            model = init_from_matpower({"bus": case.bus, "gen": case.gen, "branch": case.branch,
-                                        "baseMVA": case.base_mva})
+            model = init_from_matpower(
+                {"bus": case.bus, "gen": case.gen, "branch": case.branch, "baseMVA": case.base_mva}
+            )
         n_hvdc = len(grid.hvdc)
         hvdc_bus = np.array([h.bus for h in grid.hvdc], dtype=np.int32)
         zeros = np.zeros(n_hvdc)
@@ -182,8 +187,12 @@ class PowerFlowEngine:
         g = self.grid
         rep = lambda a: np.repeat(np.asarray(a, dtype=np.float64)[None], batch_size, axis=0)
         return PowerFlowInputs(
-            load_p_mw=rep(g.load_p_mw), load_q_mvar=rep(g.load_q_mvar), gen_p_mw=rep(g.gen_p_case_mw),
-            hvdc_p_mw=rep([h.p_mw for h in g.hvdc]), branch_outage=np.full(batch_size, -1, dtype=np.int64))
+            load_p_mw=rep(g.load_p_mw),
+            load_q_mvar=rep(g.load_q_mvar),
+            gen_p_mw=rep(g.gen_p_case_mw),
+            hvdc_p_mw=rep([h.p_mw for h in g.hvdc]),
+            branch_outage=np.full(batch_size, -1, dtype=np.int64),
+        )
 
     def _validate(self, inputs: PowerFlowInputs) -> None:
         g = self.grid
@@ -196,19 +205,25 @@ class PowerFlowEngine:
             if not np.all(np.isfinite(arr)):
                 raise ValueError(f"PowerFlowInputs.{name} contains NaN or inf")
         if inputs.branch_outage.shape != (batch,):
-            raise ValueError(f"PowerFlowInputs.branch_outage has shape {inputs.branch_outage.shape}, expected ({batch},)")
+            raise ValueError(
+                f"PowerFlowInputs.branch_outage has shape {inputs.branch_outage.shape}, expected ({batch},)"
+            )
         outage = inputs.branch_outage
         if outage.dtype.kind not in "iu" or np.any((outage < -1) | (outage >= g.n_branch)):
-            raise ValueError(f"PowerFlowInputs.branch_outage must hold integer branch rows in [0, {g.n_branch}) "
-                             f"or -1 (none), got dtype {outage.dtype}, values {np.unique(outage)[:10].tolist()}")
+            raise ValueError(
+                f"PowerFlowInputs.branch_outage must hold integer branch rows in [0, {g.n_branch}) "
+                f"or -1 (none), got dtype {outage.dtype}, values {np.unique(outage)[:10].tolist()}"
+            )
 
     # ------------------------------------------------------------------ solve
     def solve(self, inputs: PowerFlowInputs, chunk_size: int = 4096) -> PowerFlowResult:
         """Solve every row of ``inputs``; rows that diverge are flagged, never dropped."""
         self._validate(inputs)
         if inputs.batch_size > chunk_size:
-            parts = [self._solve_chunk(inputs.rows(slice(s, s + chunk_size)))
-                     for s in range(0, inputs.batch_size, chunk_size)]
+            parts = [
+                self._solve_chunk(inputs.rows(slice(s, s + chunk_size)))
+                for s in range(0, inputs.batch_size, chunk_size)
+            ]
             return PowerFlowResult.concatenate(parts)
         return self._solve_chunk(inputs)
 
@@ -285,10 +300,22 @@ class PowerFlowEngine:
         primary = gen_response / self._slack_gen_weight_share
         freq_dev = -primary / self.beta_mw_per_hz if self.primary_response else np.zeros(batch)
         result = PowerFlowResult(
-            bus_vm_pu=vm, bus_va_deg=va, bus_p_inj_mw=p_inj, bus_q_inj_mvar=q_inj,
-            branch_p_from_mw=p_from, branch_q_from_mvar=q_from, branch_p_to_mw=p_to, branch_q_to_mvar=q_to,
-            gen_p_mw=gen_p, gen_q_mvar=gen_q, loss_mw=(p_from + p_to).sum(axis=1),
-            primary_response_mw=primary, freq_dev_hz=freq_dev, converged=converged, n_iter=n_iter)
+            bus_vm_pu=vm,
+            bus_va_deg=va,
+            bus_p_inj_mw=p_inj,
+            bus_q_inj_mvar=q_inj,
+            branch_p_from_mw=p_from,
+            branch_q_from_mvar=q_from,
+            branch_p_to_mw=p_to,
+            branch_q_to_mvar=q_to,
+            gen_p_mw=gen_p,
+            gen_q_mvar=gen_q,
+            loss_mw=(p_from + p_to).sum(axis=1),
+            primary_response_mw=primary,
+            freq_dev_hz=freq_dev,
+            converged=converged,
+            n_iter=n_iter,
+        )
         bad = ~converged | ~np.isfinite(vm).all(axis=1)
         if bad.any():
             result.converged = converged & ~bad
@@ -297,4 +324,3 @@ class PowerFlowEngine:
                 if arr.dtype.kind == "f":
                     arr[bad] = 0.0
         return result
-

@@ -3,6 +3,7 @@ redispatch oracle, the validated ensemble and each agent's optimality gap.
 
 ``make_report(run_dirs, out_dir)`` writes ``report.md``, ``agents.csv``, ``report.json`` (with a
 list ``agents``) and three PNG figures."""
+
 from __future__ import annotations
 
 import csv
@@ -14,17 +15,30 @@ import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from gridrl.errors import InputError
 from gridrl.deploy import EnsembleDecider, Snapshot, policy_from_state, read_policy_file
-from gridrl.scenarios.dataset import grid_fingerprint, overflow_table, stored_result
+from gridrl.errors import InputError
+from gridrl.scenarios.dataset import overflow_table, stored_result
 from gridrl.scenarios.problem import ControlProblem
-from gridrl.training.evaluation import call_times_ms, evaluate_policy, hardware
 from gridrl.training.config import grid_from_cfg
+from gridrl.training.evaluation import call_times_ms, evaluate_policy, hardware
 from gridrl.training.loop import eval_dataset
 
-AGENT_FIELDS = ("label", "algo", "seed", "total_cases", "unsolved_frequency", "unsolved_flows", "success_rate",
-                "mean_decision_ms", "mean_loss_diff_pct", "oracle_gap_share", "mean_return", "train_cost_cumulative",
-                "train_frames", "train_seconds")
+AGENT_FIELDS = (
+    "label",
+    "algo",
+    "seed",
+    "total_cases",
+    "unsolved_frequency",
+    "unsolved_flows",
+    "success_rate",
+    "mean_decision_ms",
+    "mean_loss_diff_pct",
+    "oracle_gap_share",
+    "mean_return",
+    "train_cost_cumulative",
+    "train_frames",
+    "train_seconds",
+)
 
 
 def find_runs(paths: list[str | Path]) -> list[Path]:
@@ -93,8 +107,18 @@ def _training_curves(runs: list[dict]) -> dict[str, dict]:
 
 def _write_training_log(path: Path, agents: list[dict]) -> None:
     """Every run's periodic evaluations (progress.csv) in one file, tagged with algo and seed."""
-    fields = ("algo", "seed", "frames", "eval_success_rate", "eval_return", "eval_unsolved_frequency",
-              "eval_unsolved_flows", "train_cost_cumulative", "lagrange", "seconds")
+    fields = (
+        "algo",
+        "seed",
+        "frames",
+        "eval_success_rate",
+        "eval_return",
+        "eval_unsolved_frequency",
+        "eval_unsolved_flows",
+        "train_cost_cumulative",
+        "lagrange",
+        "seconds",
+    )
     with open(path, "w", newline="") as out:
         writer = csv.DictWriter(out, fieldnames=fields, extrasaction="ignore")
         writer.writeheader()
@@ -118,7 +142,11 @@ def _figures(out_dir: Path, agents: list[dict], curves: dict, per: dict, oracle_
         mean, std = entry["returns"].mean(0), entry["returns"].std(0)
         ax.plot(entry["frames"], mean, label=f"{algo} (mean of {entry['returns'].shape[0]} seeds)")
         ax.fill_between(entry["frames"], mean - 3 * std, mean + 3 * std, alpha=0.25)
-    ax.set_xlabel("env steps"), ax.set_ylabel("evaluation return"), ax.set_title("Fig. 4: return during training (mean, 3 sigma)")
+    (
+        ax.set_xlabel("env steps"),
+        ax.set_ylabel("evaluation return"),
+        ax.set_title("Fig. 4: return during training (mean, 3 sigma)"),
+    )
     ax.axhline(0.0, color="k", lw=0.5), ax.legend(fontsize=8)
     fig.tight_layout(), fig.savefig(out_dir / "fig4_training_return.png", dpi=120), plt.close(fig)
     names.append("fig4_training_return.png")
@@ -128,7 +156,11 @@ def _figures(out_dir: Path, agents: list[dict], curves: dict, per: dict, oracle_
     for agent, color in zip(agents, colors):
         ret = per[agent["label"]]["episode_reward"]
         ax.plot(np.cumsum(ret) / np.arange(1, len(ret) + 1), label=agent["label"], color=color)
-    ax.set_xlabel("test snapshot"), ax.set_ylabel("average return so far"), ax.set_title("Fig. 5: return during testing")
+    (
+        ax.set_xlabel("test snapshot"),
+        ax.set_ylabel("average return so far"),
+        ax.set_title("Fig. 5: return during testing"),
+    )
     ax.legend(fontsize=7)
     fig.tight_layout(), fig.savefig(out_dir / "fig5_testing_return.png", dpi=120), plt.close(fig)
     names.append("fig5_testing_return.png")
@@ -150,8 +182,13 @@ def _figures(out_dir: Path, agents: list[dict], curves: dict, per: dict, oracle_
     return names
 
 
-def make_report(run_paths: list[str | Path], out_dir: str | Path, ensemble: bool = True,
-                max_snapshots: int | None = None, command: str = "") -> dict:
+def make_report(
+    run_paths: list[str | Path],
+    out_dir: str | Path,
+    ensemble: bool = True,
+    max_snapshots: int | None = None,
+    command: str = "",
+) -> dict:
     """Evaluate every run under ``run_paths`` on its test split and write the report into ``out_dir``.
 
     All runs must share one grid and one test split (the first run's config defines it).
@@ -161,15 +198,19 @@ def make_report(run_paths: list[str | Path], out_dir: str | Path, ensemble: bool
     runs = find_runs(run_paths)
     files = [read_policy_file(r) for r in runs]
     states = [state for _, state in files]
-    order = sorted(range(len(runs)), key=lambda i: (str(states[i]["meta"].get("algo")), int(states[i]["meta"].get("seed", 0))))
+    order = sorted(
+        range(len(runs)), key=lambda i: (str(states[i]["meta"].get("algo")), int(states[i]["meta"].get("seed", 0)))
+    )
     runs, files, states = [runs[i] for i in order], [files[i] for i in order], [states[i] for i in order]
     cfg: DictConfig = OmegaConf.create(states[0]["config"])
     grid = grid_from_cfg(cfg.grid)
     problem = ControlProblem(grid, freq_tolerance_hz=float(cfg.env.freq_tolerance_hz))
     test, _ = eval_dataset(cfg, grid, problem)
     if "oracle" not in test.keys():
-        raise InputError(f"{cfg.dataset.path or 'the cached test split'}: the test split has no oracle labels; "
-                         "generate it with oracle=true (make_dataset) or dataset.oracle=true (train)")
+        raise InputError(
+            f"{cfg.dataset.path or 'the cached test split'}: the test split has no oracle labels; "
+            "generate it with oracle=true (make_dataset) or dataset.oracle=true (train)"
+        )
     n = test.batch_size[0] if max_snapshots is None else min(int(max_snapshots), test.batch_size[0])
     test = test[:n]
     bench_loss = test["benchmark", "loss_mw"].numpy()
@@ -188,31 +229,53 @@ def make_report(run_paths: list[str | Path], out_dir: str | Path, ensemble: bool
         per[label] = snap
         timing = policy_decision_ms(policy, int(meta["obs_size"]))
         both = snap["solved"] & oracle_ok
-        agents.append({
-            "label": label, "algo": meta["algo"], "seed": int(meta["seed"]), "path": str(run),
-            "total_cases": ev["total_cases"], "unsolved_frequency": ev["unsolved_frequency"],
-            "unsolved_flows": ev["unsolved_flows"], "success_rate": ev["success_rate"],
-            "mean_decision_ms": timing["median"], "p99_decision_ms": timing["p99"],
-            "mean_loss_diff_pct": ev["mean_loss_diff_pct"], "mean_return": ev["mean_return"],
-            "oracle_gap_share": _gap_share(snap["loss_mw"], bench_loss, oracle_loss, both),
-            "train_cost_cumulative": trained.get("train_cost_cumulative"), "train_frames": trained.get("train_frames"),
-            "train_seconds": trained.get("train_seconds")})
+        agents.append(
+            {
+                "label": label,
+                "algo": meta["algo"],
+                "seed": int(meta["seed"]),
+                "path": str(run),
+                "total_cases": ev["total_cases"],
+                "unsolved_frequency": ev["unsolved_frequency"],
+                "unsolved_flows": ev["unsolved_flows"],
+                "success_rate": ev["success_rate"],
+                "mean_decision_ms": timing["median"],
+                "p99_decision_ms": timing["p99"],
+                "mean_loss_diff_pct": ev["mean_loss_diff_pct"],
+                "mean_return": ev["mean_return"],
+                "oracle_gap_share": _gap_share(snap["loss_mw"], bench_loss, oracle_loss, both),
+                "train_cost_cumulative": trained.get("train_cost_cumulative"),
+                "train_frames": trained.get("train_frames"),
+                "train_seconds": trained.get("train_seconds"),
+            }
+        )
         if meta["algo"] != "sac":
             policies.append(policy)
 
     bench_counts = test["benchmark", "overflow_count"].numpy()
     bench_freq_ok = np.abs(test["benchmark", "freq_dev_hz"].numpy()) <= problem.freq_tolerance_hz
-    baselines = [{
-        "label": "benchmark (proportional to reserves)", "total_cases": n,
-        "unsolved_frequency": int((~bench_freq_ok).sum()), "unsolved_flows": int((bench_counts > 0).sum()),
-        "success_rate": float((bench_freq_ok & (bench_counts == 0)).mean()), "mean_loss_diff_pct": 0.0,
-    }, {
-        "label": "oracle (LP + AC re-dispatch)", "total_cases": n,
-        "unsolved_frequency": int((np.abs(test["oracle", "freq_dev_hz"].numpy()) > problem.freq_tolerance_hz).sum()),
-        "unsolved_flows": int((test["oracle", "overflow_count"].numpy() > 0).sum()),
-        "success_rate": float(oracle_ok.mean()), "mean_decision_ms": float(test["oracle", "solve_ms"].numpy().mean()),
-        "mean_loss_diff_pct": float(np.nanmean(oracle_diff)), "oracle_gap_share": 1.0,
-    }]
+    baselines = [
+        {
+            "label": "benchmark (proportional to reserves)",
+            "total_cases": n,
+            "unsolved_frequency": int((~bench_freq_ok).sum()),
+            "unsolved_flows": int((bench_counts > 0).sum()),
+            "success_rate": float((bench_freq_ok & (bench_counts == 0)).mean()),
+            "mean_loss_diff_pct": 0.0,
+        },
+        {
+            "label": "oracle (LP + AC re-dispatch)",
+            "total_cases": n,
+            "unsolved_frequency": int(
+                (np.abs(test["oracle", "freq_dev_hz"].numpy()) > problem.freq_tolerance_hz).sum()
+            ),
+            "unsolved_flows": int((test["oracle", "overflow_count"].numpy() > 0).sum()),
+            "success_rate": float(oracle_ok.mean()),
+            "mean_decision_ms": float(test["oracle", "solve_ms"].numpy().mean()),
+            "mean_loss_diff_pct": float(np.nanmean(oracle_diff)),
+            "oracle_gap_share": 1.0,
+        },
+    ]
     counts = {"Benchmark": bench_counts}
     counts.update({a["label"]: per[a["label"]]["overflow_count"] for a in agents})
     counts["Oracle"] = test["oracle", "overflow_count"].numpy()
@@ -227,10 +290,21 @@ def make_report(run_paths: list[str | Path], out_dir: str | Path, ensemble: bool
     figures = _figures(out_dir, agents, curves, per, oracle_diff)
     _write_training_log(out_dir / "training_curves.csv", agents)
     for agent in agents:
-        agent["path"] = os.path.relpath(agent["path"]) if Path(agent["path"]).resolve().is_relative_to(Path.cwd()) else agent["path"]
-    report = {"grid": grid.name, "test_snapshots": n, "freq_tolerance_hz": problem.freq_tolerance_hz,
-              "hardware": hardware(), "command": command, "agents": agents, "baselines": baselines,
-              "figures": figures}
+        agent["path"] = (
+            os.path.relpath(agent["path"])
+            if Path(agent["path"]).resolve().is_relative_to(Path.cwd())
+            else agent["path"]
+        )
+    report = {
+        "grid": grid.name,
+        "test_snapshots": n,
+        "freq_tolerance_hz": problem.freq_tolerance_hz,
+        "hardware": hardware(),
+        "command": command,
+        "agents": agents,
+        "baselines": baselines,
+        "figures": figures,
+    }
     (out_dir / "report.json").write_text(json.dumps(report, indent=2, default=float))
     with open(out_dir / "agents.csv", "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=AGENT_FIELDS, extrasaction="ignore")
@@ -255,13 +329,20 @@ def _ensemble(problem, policies, test, bench_loss, oracle_loss, oracle_ok) -> di
         totals.append(d.timings_ms["total"])
     solved, counts, loss, freq_ok = map(np.asarray, (solved, counts, loss, freq_ok))
     unsafe = int(((counts > 0) & oracle_ok).sum())
-    return {"label": f"validated ensemble of {len(policies)} (oracle fallback)", "total_cases": n,
-            "unsolved_frequency": int((~freq_ok).sum()), "unsolved_flows": int((counts > 0).sum()),
-            "success_rate": float(solved.mean()), "mean_decision_ms": float(np.mean(totals)),
-            "p99_decision_ms": float(np.percentile(totals, 99)),
-            "mean_loss_diff_pct": float(np.mean(100.0 * (bench_loss - loss) / bench_loss)),
-            "oracle_gap_share": _gap_share(loss, bench_loss, oracle_loss, solved & oracle_ok),
-            "decisions_by_source": sources, "overflow_where_oracle_feasible": unsafe, "overflow_counts": counts}
+    return {
+        "label": f"validated ensemble of {len(policies)} (oracle fallback)",
+        "total_cases": n,
+        "unsolved_frequency": int((~freq_ok).sum()),
+        "unsolved_flows": int((counts > 0).sum()),
+        "success_rate": float(solved.mean()),
+        "mean_decision_ms": float(np.mean(totals)),
+        "p99_decision_ms": float(np.percentile(totals, 99)),
+        "mean_loss_diff_pct": float(np.mean(100.0 * (bench_loss - loss) / bench_loss)),
+        "oracle_gap_share": _gap_share(loss, bench_loss, oracle_loss, solved & oracle_ok),
+        "decisions_by_source": sources,
+        "overflow_where_oracle_feasible": unsafe,
+        "overflow_counts": counts,
+    }
 
 
 def _fmt(value, pct: bool = False, digits: int = 3) -> str:
@@ -273,14 +354,18 @@ def _fmt(value, pct: bool = False, digits: int = 3) -> str:
 def table_ii(rows: list[dict]) -> str:
     """The paper's Table II (plus eq. 23 and the oracle share) in markdown, one line per row dict
     (``label`` or ``algo`` + ``seed``, the counts of ``evaluate_policy``)."""
-    lines = ["| Agent | Total cases | Unsolved w.r.t. freq. | Unsolved w.r.t. flows | Success rate (%) | "
-             "Avg. decision time (ms) | Loss diff. eq. 23 (%) | Share of oracle's loss gain |",
-             "|---|---|---|---|---|---|---|---|"]
+    lines = [
+        "| Agent | Total cases | Unsolved w.r.t. freq. | Unsolved w.r.t. flows | Success rate (%) | "
+        "Avg. decision time (ms) | Loss diff. eq. 23 (%) | Share of oracle's loss gain |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     for row in rows:
         label = row.get("label") or f"{row['algo']} seed {row['seed']}"
-        lines.append(f"| {label} | {row['total_cases']} | {row['unsolved_frequency']} | {row['unsolved_flows']} | "
-                     f"{_fmt(row['success_rate'], pct=True)} | {_fmt(row.get('mean_decision_ms'))} | "
-                     f"{_fmt(row.get('mean_loss_diff_pct'))} | {_fmt(row.get('oracle_gap_share'))} |")
+        lines.append(
+            f"| {label} | {row['total_cases']} | {row['unsolved_frequency']} | {row['unsolved_flows']} | "
+            f"{_fmt(row['success_rate'], pct=True)} | {_fmt(row.get('mean_decision_ms'))} | "
+            f"{_fmt(row.get('mean_loss_diff_pct'))} | {_fmt(row.get('oracle_gap_share'))} |"
+        )
     return "\n".join(lines)
 
 
@@ -288,25 +373,46 @@ def _markdown(report: dict, counts: dict) -> str:
     lines = [f"# Evaluation report: {report['grid']}", ""]
     if report["command"]:
         lines += ["Made with:", "", f"    {report['command']}", ""]
-    lines += [f"{report['test_snapshots']} held-out test snapshots; success = converged, no monitored element above "
-              f"its limit and |delta f| <= {report['freq_tolerance_hz']} Hz. Decision times on {report['hardware']}.", "",
-              "## Table II: testing results", "", table_ii(report["agents"] + report["baselines"])]
+    lines += [
+        f"{report['test_snapshots']} held-out test snapshots; success = converged, no monitored element above "
+        f"its limit and |delta f| <= {report['freq_tolerance_hz']} Hz. Decision times on {report['hardware']}.",
+        "",
+        "## Table II: testing results",
+        "",
+        table_ii(report["agents"] + report["baselines"]),
+    ]
     ens = [b for b in report["baselines"] if "decisions_by_source" in b]
     if ens:
         e = ens[0]
-        lines += ["", f"Validated ensemble: decisions by source {e['decisions_by_source']}; executed actions leaving an "
-                      f"overflow on a snapshot the oracle solves: {e['overflow_where_oracle_feasible']}."]
+        lines += [
+            "",
+            f"Validated ensemble: decisions by source {e['decisions_by_source']}; executed actions leaving an "
+            f"overflow on a snapshot the oracle solves: {e['overflow_where_oracle_feasible']}.",
+        ]
     lines += ["", "## Table III: snapshots by number of overflows", "", overflow_table(counts), ""]
     train = [a for a in report["agents"] if a.get("train_cost_cumulative") is not None]
     if train:
-        lines += ["## Training", "", "| Agent | env steps | seconds | overflows met while training (cumulative cost) |",
-                  "|---|---|---|---|"]
-        lines += [f"| {a['label']} | {a['train_frames']} | {a['train_seconds']:.0f} | {a['train_cost_cumulative']:.0f} |"
-                  for a in train]
+        lines += [
+            "## Training",
+            "",
+            "| Agent | env steps | seconds | overflows met while training (cumulative cost) |",
+            "|---|---|---|---|",
+        ]
+        lines += [
+            f"| {a['label']} | {a['train_frames']} | {a['train_seconds']:.0f} | {a['train_cost_cumulative']:.0f} |"
+            for a in train
+        ]
         by_algo: dict[str, list[float]] = {}
         for a in train:
             by_algo.setdefault(a["algo"], []).append(float(a["train_cost_cumulative"]))
-        lines += ["", "Mean cumulative training cost over seeds: " + "; ".join(
-            f"{algo} {np.mean(v):.0f} (min {np.min(v):.0f}, max {np.max(v):.0f}, {len(v)} seeds)" for algo, v in by_algo.items()), ""]
+        lines += [
+            "",
+            "Mean cumulative training cost over seeds: "
+            + "; ".join(
+                f"{algo} {np.mean(v):.0f} (min {np.min(v):.0f}, max {np.max(v):.0f}, {len(v)} seeds)"
+                for algo, v in by_algo.items()
+            ),
+            "",
+        ]
     lines += ["## Figures", ""] + [f"![{name}]({name})" for name in report["figures"]] + [""]
     return "\n".join(lines)

@@ -5,6 +5,7 @@ Reproducibility: chunk ``k`` draws from ``SeedSequence(seed).spawn(n_chunks)[k]`
 the LP are deterministic, so the dataset depends on (grid, config, seed, chunk_size) only, not on
 the number of worker processes.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -28,8 +29,18 @@ from gridrl.scenarios.problem import ControlProblem
 from gridrl.scenarios.sampler import SnapshotBatch, SnapshotSampler
 
 DATASET_VERSION = 2  # 2: setpoints clipped to unit limits, oracle labels honour them, angles referenced
-STATE_FIELDS = ("bus_vm_pu", "bus_va_deg", "bus_p_inj_mw", "bus_q_inj_mvar", "branch_p_from_mw",
-                "branch_q_from_mvar", "branch_p_to_mw", "branch_q_to_mvar", "gen_p_mw", "gen_q_mvar")
+STATE_FIELDS = (
+    "bus_vm_pu",
+    "bus_va_deg",
+    "bus_p_inj_mw",
+    "bus_q_inj_mvar",
+    "branch_p_from_mw",
+    "branch_q_from_mvar",
+    "branch_p_to_mw",
+    "branch_q_to_mvar",
+    "gen_p_mw",
+    "gen_q_mvar",
+)
 #: float fields of a stored solved state (plus its ``converged`` flag)
 RESULT_FIELDS = STATE_FIELDS + ("loss_mw", "primary_response_mw", "freq_dev_hz")
 
@@ -60,8 +71,10 @@ class DatasetConfig:
         for key, low in (("n_snapshots", 1), ("test_size", 0), ("seed", 0), ("chunk_size", 1), ("n_workers", 1)):
             integer(key, low)
         if self.test_size >= self.n_snapshots:
-            raise DatasetConfigError(f"dataset config test_size={self.test_size}: must be below n_snapshots="
-                                     f"{self.n_snapshots} (the rest is the train split)")
+            raise DatasetConfigError(
+                f"dataset config test_size={self.test_size}: must be below n_snapshots="
+                f"{self.n_snapshots} (the rest is the train split)"
+            )
         tol = self.freq_tolerance_hz
         if not isinstance(tol, (int, float)) or isinstance(tol, bool) or not np.isfinite(tol) or tol <= 0:
             raise DatasetConfigError(f"dataset config freq_tolerance_hz={tol!r}: must be a positive number of Hz")
@@ -74,27 +87,31 @@ def _as_tensor(array: np.ndarray, dtype=None) -> torch.Tensor:
     return torch.as_tensor(np.ascontiguousarray(array), dtype=dtype)
 
 
-def batch_to_tensordict(problem: ControlProblem, batch: SnapshotBatch, oracle: RedispatchOracle | None,
-                        store_states: bool) -> TensorDict:
+def batch_to_tensordict(
+    problem: ControlProblem, batch: SnapshotBatch, oracle: RedispatchOracle | None, store_states: bool
+) -> TensorDict:
     """Labels and inputs of a solved ``SnapshotBatch`` as a TensorDict with batch size [N]."""
     n = len(batch.lost_mw)
     f64, f32 = torch.float64, torch.float32
-    td = TensorDict({
-        "load_p_mw": _as_tensor(batch.load_p_mw, f64),
-        "load_q_mvar": _as_tensor(batch.load_q_mvar, f64),
-        "gen_setpoint_mw": _as_tensor(batch.gen_setpoint_mw, f64),
-        "hvdc_pre_mw": _as_tensor(batch.hvdc_pre_mw, f64),
-        "hvdc_post_mw": _as_tensor(batch.hvdc_post_mw, f64),
-        "branch_outage": _as_tensor(batch.branch_outage, torch.int64),
-        "blocked_hvdc": _as_tensor(batch.blocked_hvdc, torch.int64),
-        "blocked_poles": _as_tensor(batch.blocked_poles, torch.int64),
-        "lost_mw": _as_tensor(batch.lost_mw, f64),
-        "pre": {
-            "converged": _as_tensor(batch.pre.converged),
-            "monitored_flow_mw": _as_tensor(problem.monitored_flow_mw(batch.pre), f32),
-            "overflow_count": _as_tensor(problem.overflow_count(batch.pre), torch.int64),
+    td = TensorDict(
+        {
+            "load_p_mw": _as_tensor(batch.load_p_mw, f64),
+            "load_q_mvar": _as_tensor(batch.load_q_mvar, f64),
+            "gen_setpoint_mw": _as_tensor(batch.gen_setpoint_mw, f64),
+            "pre_hvdc_p_mw": _as_tensor(batch.pre_hvdc_p_mw, f64),
+            "hvdc_p_mw": _as_tensor(batch.hvdc_p_mw, f64),
+            "branch_outage": _as_tensor(batch.branch_outage, torch.int64),
+            "blocked_hvdc": _as_tensor(batch.blocked_hvdc, torch.int64),
+            "blocked_poles": _as_tensor(batch.blocked_poles, torch.int64),
+            "lost_mw": _as_tensor(batch.lost_mw, f64),
+            "pre": {
+                "converged": _as_tensor(batch.pre.converged),
+                "monitored_flow_mw": _as_tensor(problem.monitored_flow_mw(batch.pre), f32),
+                "overflow_count": _as_tensor(problem.overflow_count(batch.pre), torch.int64),
+            },
         },
-    }, batch_size=[n])
+        batch_size=[n],
+    )
     for name, res in (("post", batch.post), ("benchmark", batch.benchmark)):
         sub = {
             "converged": _as_tensor(res.converged),
@@ -111,16 +128,19 @@ def batch_to_tensordict(problem: ControlProblem, batch: SnapshotBatch, oracle: R
     if oracle is not None:
         inputs = batch.post_inputs()
         results = [oracle.solve(inputs.rows(slice(i, i + 1)), batch.post.rows(slice(i, i + 1))) for i in range(n)]
-        td["oracle"] = TensorDict({
-            "feasible": torch.tensor([r.feasible for r in results]),
-            "loss_mw": torch.tensor([r.loss_mw for r in results], dtype=f64),
-            "freq_dev_hz": torch.tensor([float(r.result.freq_dev_hz[0]) for r in results], dtype=f64),
-            "overflow_count": torch.tensor([int(problem.overflow_count(r.result)[0]) for r in results]),
-            "solve_ms": torch.tensor([r.solve_ms for r in results], dtype=f64),
-            "iterations": torch.tensor([r.iterations for r in results]),
-            "gen_setpoint_mw": _as_tensor(np.stack([r.gen_setpoint_mw for r in results]), f64),
-            "shed_mw": _as_tensor(np.stack([r.shed_mw for r in results]), f64),
-        }, batch_size=[n])
+        td["oracle"] = TensorDict(
+            {
+                "feasible": torch.tensor([r.feasible for r in results]),
+                "loss_mw": torch.tensor([r.loss_mw for r in results], dtype=f64),
+                "freq_dev_hz": torch.tensor([float(r.result.freq_dev_hz[0]) for r in results], dtype=f64),
+                "overflow_count": torch.tensor([int(problem.overflow_count(r.result)[0]) for r in results]),
+                "solve_ms": torch.tensor([r.solve_ms for r in results], dtype=f64),
+                "iterations": torch.tensor([r.iterations for r in results]),
+                "gen_setpoint_mw": _as_tensor(np.stack([r.gen_setpoint_mw for r in results]), f64),
+                "shed_mw": _as_tensor(np.stack([r.shed_mw for r in results]), f64),
+            },
+            batch_size=[n],
+        )
     return td
 
 
@@ -130,8 +150,12 @@ _WORKER: dict = {}
 
 def _init_worker(grid: Grid, config: DatasetConfig) -> None:
     problem = ControlProblem(grid, freq_tolerance_hz=config.freq_tolerance_hz)
-    _WORKER.update(problem=problem, sampler=SnapshotSampler(problem),
-                   oracle=RedispatchOracle(problem) if config.oracle else None, config=config)
+    _WORKER.update(
+        problem=problem,
+        sampler=SnapshotSampler(problem),
+        oracle=RedispatchOracle(problem) if config.oracle else None,
+        config=config,
+    )
 
 
 def _run_chunk(args) -> TensorDict:
@@ -183,8 +207,9 @@ def grid_fingerprint(problem: ControlProblem) -> str:
     return h.hexdigest()[:16]
 
 
-def make_dataset(grid: Grid, config: DatasetConfig, out_dir: str | Path | None = None,
-                 progress: bool = True) -> tuple[TensorDict, TensorDict, dict]:
+def make_dataset(
+    grid: Grid, config: DatasetConfig, out_dir: str | Path | None = None, progress: bool = True
+) -> tuple[TensorDict, TensorDict, dict]:
     """Generate, split (the first ``n - test_size`` train, the rest test) and optionally save.
 
     Returns (train, test, meta). ``meta`` holds the grid fingerprint, limits and generation figures.
@@ -196,10 +221,16 @@ def make_dataset(grid: Grid, config: DatasetConfig, out_dir: str | Path | None =
     n_train = config.n_snapshots - config.test_size
     train, test = data[:n_train], data[n_train:]
     meta = {
-        "version": DATASET_VERSION, "grid": grid.name, "case_path": str(grid.case_path),
-        "fingerprint": grid_fingerprint(problem), "limits_mw": problem.limit_mw.tolist(),
-        "monitored": [m.name for m in grid.monitored], "config": config.__dict__.copy(),
-        "n_train": n_train, "n_test": config.test_size, "seconds": elapsed,
+        "version": DATASET_VERSION,
+        "grid": grid.name,
+        "case_path": str(grid.case_path),
+        "fingerprint": grid_fingerprint(problem),
+        "limits_mw": problem.limit_mw.tolist(),
+        "monitored": [m.name for m in grid.monitored],
+        "config": config.__dict__.copy(),
+        "n_train": n_train,
+        "n_test": config.test_size,
+        "seconds": elapsed,
         "snapshots_per_s": config.n_snapshots / elapsed,
     }
     if out_dir is not None:
@@ -230,7 +261,9 @@ def load_dataset(path: str | Path) -> tuple[TensorDict, TensorDict, dict]:
         raise FileNotFoundError(f"{path}: not a gridrl dataset (no meta.json)")
     meta = json.loads(meta_file.read_text())
     if meta.get("version") != DATASET_VERSION:
-        raise DatasetConfigError(f"{path}: dataset version {meta.get('version')} is not {DATASET_VERSION}; regenerate it")
+        raise DatasetConfigError(
+            f"{path}: dataset version {meta.get('version')} is not {DATASET_VERSION}; regenerate it"
+        )
     return TensorDict.load_memmap(path / "train"), TensorDict.load_memmap(path / "test"), meta
 
 
@@ -240,15 +273,18 @@ def stored_result(snapshots: TensorDict, name: str = "post") -> PowerFlowResult 
     sub = snapshots.get(name, None)
     if sub is None or "bus_vm_pu" not in sub.keys():
         return None
-    as_rows = lambda t: t.numpy().reshape((-1,) + tuple(t.shape[snapshots.batch_dims:]))  # noqa: E731
+    as_rows = lambda t: t.numpy().reshape((-1,) + tuple(t.shape[snapshots.batch_dims :]))  # noqa: E731
     return result_from_arrays({f: as_rows(sub[f]) for f in RESULT_FIELDS + ("converged",)})
 
 
 def result_from_arrays(arrays) -> PowerFlowResult:
     """A ``PowerFlowResult`` from stored arrays (``RESULT_FIELDS`` and ``converged``, leading dim the rows)."""
     converged = np.asarray(arrays["converged"], dtype=bool)
-    return PowerFlowResult(**{f: np.asarray(arrays[f], dtype=np.float64) for f in RESULT_FIELDS}, converged=converged,
-                           n_iter=np.zeros(converged.shape[0], dtype=np.int64))
+    return PowerFlowResult(
+        **{f: np.asarray(arrays[f], dtype=np.float64) for f in RESULT_FIELDS},
+        converged=converged,
+        n_iter=np.zeros(converged.shape[0], dtype=np.int64),
+    )
 
 
 def overflow_table(rows: dict[str, np.ndarray], max_count: int | None = None) -> str:
@@ -277,9 +313,11 @@ def dataset_summary(data: TensorDict) -> dict:
         "benchmark_mean_abs_freq_dev_hz": float(data["benchmark", "freq_dev_hz"].abs().mean()),
     }
     if "oracle" in data.keys():
-        out.update({
-            "oracle_feasible_share": float(data["oracle", "feasible"].double().mean()),
-            "oracle_mean_loss_mw": float(data["oracle", "loss_mw"].mean()),
-            "oracle_mean_solve_ms": float(data["oracle", "solve_ms"].mean()),
-        })
+        out.update(
+            {
+                "oracle_feasible_share": float(data["oracle", "feasible"].double().mean()),
+                "oracle_mean_loss_mw": float(data["oracle", "loss_mw"].mean()),
+                "oracle_mean_solve_ms": float(data["oracle", "solve_ms"].mean()),
+            }
+        )
     return out

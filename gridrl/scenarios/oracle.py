@@ -7,6 +7,7 @@ change in system losses, linearised with loss sensitivities from the AC solution
 solved with SciPy's HiGHS, then checked with an AC power flow and re-linearised at the AC result
 until the AC state is within limits and frequency is recovered (or the iteration budget ends).
 """
+
 from __future__ import annotations
 
 import time
@@ -34,15 +35,21 @@ def dc_ptdf(problem: ControlProblem, outage: int = -1) -> np.ndarray:
         in_service[outage] = False
     b = np.where(in_service, 1.0 / (x * tap), 0.0)
     n_br, n_bus = g.n_branch, g.n_bus
-    incidence = csr_matrix((np.r_[np.ones(n_br), -np.ones(n_br)],
-                            (np.r_[np.arange(n_br), np.arange(n_br)], np.r_[g.branch_from_bus, g.branch_to_bus])),
-                           shape=(n_br, n_bus))
-    b_bus = (incidence.T @ csr_matrix((b, (np.arange(n_br), np.arange(n_br))), shape=(n_br, n_br)) @ incidence).toarray()
+    incidence = csr_matrix(
+        (
+            np.r_[np.ones(n_br), -np.ones(n_br)],
+            (np.r_[np.arange(n_br), np.arange(n_br)], np.r_[g.branch_from_bus, g.branch_to_bus]),
+        ),
+        shape=(n_br, n_bus),
+    )
+    b_bus = (
+        incidence.T @ csr_matrix((b, (np.arange(n_br), np.arange(n_br))), shape=(n_br, n_br)) @ incidence
+    ).toarray()
     ref = int(np.flatnonzero(g.case.bus[:, BUS_TYPE] == REF_BUS_TYPE)[0])
     keep = np.flatnonzero(np.arange(n_bus) != ref)
     theta = np.zeros((n_bus, n_bus))
     theta[np.ix_(keep, keep)] = np.linalg.inv(b_bus[np.ix_(keep, keep)])
-    return (b[:, None] * (incidence @ theta))
+    return b[:, None] * (incidence @ theta)
 
 
 def admittance_matrix(problem: ControlProblem, outage: int = -1):
@@ -88,8 +95,12 @@ def loss_sensitivities(problem: ControlProblem, result: PowerFlowResult, ybus) -
     ds_dvm = diags(v) @ np.conj(ybus @ dv_m) + diags(np.conj(current)) @ dv_m
     ds_dva = 1j * diags(v) @ np.conj(diags(current) - ybus @ diags(v))
     ds_dva, ds_dvm = ds_dva.tocsr(), ds_dvm.tocsr()
-    jac = vstack([hstack([ds_dva[non_ref][:, non_ref].real, ds_dvm[non_ref][:, pq].real]),
-                  hstack([ds_dva[pq][:, non_ref].imag, ds_dvm[pq][:, pq].imag])]).tocsc()
+    jac = vstack(
+        [
+            hstack([ds_dva[non_ref][:, non_ref].real, ds_dvm[non_ref][:, pq].real]),
+            hstack([ds_dva[pq][:, non_ref].imag, ds_dvm[pq][:, pq].imag]),
+        ]
+    ).tocsc()
     grad_ref = np.r_[ds_dva[ref].toarray()[0, non_ref].real, ds_dvm[ref].toarray()[0, pq].real]
     adjoint = spsolve(jac.T.tocsc(), grad_ref)
     lf = np.zeros(g.n_bus)
@@ -103,7 +114,8 @@ class OracleResult:
 
     feasible: AC state within every monitored limit, |delta f| within tolerance and every in-service
         unit's setpoint within [Pmin, Pmax] (``ControlProblem.solved``).
-    gen_setpoint_mw: (n_gen,) final setpoints (within the unit limits whenever ``feasible``). shed_mw: (n_load,) load shed.
+    gen_setpoint_mw: (n_gen,) final setpoints (within the unit limits whenever ``feasible``).
+    shed_mw: (n_load,) load shed.
     loss_mw: AC losses of the final state. iterations: LP + AC rounds. solve_ms: wall time.
     result: the final AC power flow (one row). reason: why it is infeasible, '' otherwise.
     """
@@ -132,9 +144,16 @@ class RedispatchOracle:
         shed_penalty: objective cost per MW shed (load is shed only when needed).
     """
 
-    def __init__(self, problem: ControlProblem, margin: float = 0.01, max_rounds: int = 4,
-                 move_penalty: float = 1e-2, shed_penalty: float = 10.0, trust: float = 0.3,
-                 trust_mw: float = 10.0):
+    def __init__(
+        self,
+        problem: ControlProblem,
+        margin: float = 0.01,
+        max_rounds: int = 4,
+        move_penalty: float = 1e-2,
+        shed_penalty: float = 10.0,
+        trust: float = 0.3,
+        trust_mw: float = 10.0,
+    ):
         self.problem = problem
         self.margin = margin
         self.max_rounds = max_rounds
@@ -180,8 +199,9 @@ class RedispatchOracle:
                 two_sided.append(False)
         return np.array(rows), np.array(flows), np.array(two_sided)
 
-    def solve(self, inputs: PowerFlowInputs, result: PowerFlowResult,
-              controllable_loads: np.ndarray | None = None) -> OracleResult:
+    def solve(
+        self, inputs: PowerFlowInputs, result: PowerFlowResult, controllable_loads: np.ndarray | None = None
+    ) -> OracleResult:
         """Re-dispatch one post-disturbance snapshot.
 
         inputs: one row (its ``gen_p_mw`` are the setpoints before correction); result: its solved
@@ -236,29 +256,50 @@ class RedispatchOracle:
             force_up = np.clip(p_min[gens] - setpoint[gens], 0.0, None)
             force_down = np.clip(setpoint[gens] - p_max[gens], 0.0, None)
             a_ub = [a_flow, np.r_[np.ones(2 * n_g), np.zeros(n_l)][None]]
-            b_ub = [limit - base, [(1.0 + self.trust) * abs(imbalance) + self.trust_mw
-                                   + force_up.sum() + force_down.sum()]]
+            b_ub = [
+                limit - base,
+                [(1.0 + self.trust) * abs(imbalance) + self.trust_mw + force_up.sum() + force_down.sum()],
+            ]
             if two_sided.any():
                 a_ub.append(-a_flow[two_sided])
                 b_ub.append(limit[two_sided] + base[two_sided])
-            upper = np.r_[np.clip(p_max[gens] - setpoint[gens], 0, None),
-                          np.clip(setpoint[gens] - p_min[gens], 0, None),
-                          np.clip(max_shed[controllable] - shed[controllable], 0, None)]
+            upper = np.r_[
+                np.clip(p_max[gens] - setpoint[gens], 0, None),
+                np.clip(setpoint[gens] - p_min[gens], 0, None),
+                np.clip(max_shed[controllable] - shed[controllable], 0, None),
+            ]
             lower = np.r_[force_up, force_down, np.zeros(n_l)]
-            lp = linprog(c, A_ub=np.vstack(a_ub), b_ub=np.concatenate(b_ub), A_eq=a_eq, b_eq=b_eq,
-                         bounds=np.c_[lower, np.maximum(upper, lower)], method="highs")
+            lp = linprog(
+                c,
+                A_ub=np.vstack(a_ub),
+                b_ub=np.concatenate(b_ub),
+                A_eq=a_eq,
+                b_eq=b_eq,
+                bounds=np.c_[lower, np.maximum(upper, lower)],
+                method="highs",
+            )
             if lp.status != 0:
                 reason = f"LP {('infeasible' if lp.status == 2 else lp.message)} in round {rounds}"
                 break
             x = lp.x
-            setpoint[gens] = np.clip(setpoint[gens] + x[:n_g] - x[n_g:2 * n_g], p_min[gens], p_max[gens])
-            shed[controllable] += x[2 * n_g:]
-            step_inputs = PowerFlowInputs(load_p_mw=(load_p - shed)[None], load_q_mvar=inputs.load_q_mvar,
-                                          gen_p_mw=setpoint[None], hvdc_p_mw=inputs.hvdc_p_mw,
-                                          branch_outage=inputs.branch_outage)
+            setpoint[gens] = np.clip(setpoint[gens] + x[:n_g] - x[n_g : 2 * n_g], p_min[gens], p_max[gens])
+            shed[controllable] += x[2 * n_g :]
+            step_inputs = PowerFlowInputs(
+                load_p_mw=(load_p - shed)[None],
+                load_q_mvar=inputs.load_q_mvar,
+                gen_p_mw=setpoint[None],
+                hvdc_p_mw=inputs.hvdc_p_mw,
+                branch_outage=inputs.branch_outage,
+            )
             current = p.solve(step_inputs)
         feasible = bool(p.solved(current, setpoint[None])[0])
-        return OracleResult(feasible=feasible, gen_setpoint_mw=setpoint, shed_mw=shed,
-                            loss_mw=float(current.loss_mw[0]), iterations=rounds,
-                            solve_ms=1e3 * (time.perf_counter() - start), result=current,
-                            reason="" if feasible else reason)
+        return OracleResult(
+            feasible=feasible,
+            gen_setpoint_mw=setpoint,
+            shed_mw=shed,
+            loss_mw=float(current.loss_mw[0]),
+            iterations=rounds,
+            solve_ms=1e3 * (time.perf_counter() - start),
+            result=current,
+            reason="" if feasible else reason,
+        )

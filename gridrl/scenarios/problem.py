@@ -3,6 +3,7 @@
 Shared by the snapshot sampler, the baselines, the environment and the decision API, so that all of
 them measure overflows and frequency the same way.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -12,7 +13,6 @@ from scipy.sparse import csr_matrix
 
 from gridrl.grid import Grid
 from gridrl.powerflow import PowerFlowEngine, PowerFlowInputs, PowerFlowResult
-
 
 #: MW by which a setpoint may pass a unit limit and still count as within it (float round-off only)
 LIMIT_TOLERANCE_MW = 1e-6
@@ -70,9 +70,13 @@ class ControlProblem:
         for i, element in enumerate(grid.monitored):
             for branch, sign in zip(element.branches, element.signs):
                 if sign > 0:
-                    rows_f.append(i); cols_f.append(branch); vals_f.append(1.0)
+                    rows_f.append(i)
+                    cols_f.append(branch)
+                    vals_f.append(1.0)
                 else:
-                    rows_t.append(i); cols_t.append(branch); vals_t.append(1.0)
+                    rows_t.append(i)
+                    cols_t.append(branch)
+                    vals_t.append(1.0)
         # flowgate flow = sum of sending-end powers in the listed direction
         self._mon_from = csr_matrix((vals_f, (rows_f, cols_f)), shape=(n_mon, n_br))
         self._mon_to = csr_matrix((vals_t, (rows_t, cols_t)), shape=(n_mon, n_br))
@@ -95,8 +99,10 @@ class ControlProblem:
                 moved = share_change(local, np.array([-h.p_mw]), p_min, p_max)
                 if (local - moved).sum() < h.p_mw - 1e-6:
                     raise InfeasibleDispatchError(
-                        f"{g.overlay_path or g.name}: HVDC infeed {h.name!r} ({h.p_mw:.0f} MW) cannot displace that much "
-                        f"generation in {'area ' + str(g.bus_area[h.bus]) if g.hvdc_displaces == 'area' else 'the system'}")
+                        f"{g.overlay_path or g.name}: HVDC infeed {h.name!r} ({h.p_mw:.0f} MW) cannot displace "
+                        f"that much generation in "
+                        f"{'area ' + str(g.bus_area[h.bus]) if g.hvdc_displaces == 'area' else 'the system'}"
+                    )
                 gen_p = np.where(mask, moved, gen_p)
         # balance demand and an estimate of losses, then let the solve settle the remaining mismatch
         losses_guess = 0.02 * inputs.load_p_mw.sum()
@@ -112,8 +118,13 @@ class ControlProblem:
         inputs.gen_p_mw = gen_p
         result = self.engine.solve(inputs)
         self.engine.v_init = _complex_voltage(result)
-        return NominalState(gen_p_mw=gen_p[0], load_p_mw=inputs.load_p_mw[0], load_q_mvar=inputs.load_q_mvar[0],
-                            hvdc_p_mw=inputs.hvdc_p_mw[0], result=result)
+        return NominalState(
+            gen_p_mw=gen_p[0],
+            load_p_mw=inputs.load_p_mw[0],
+            load_q_mvar=inputs.load_q_mvar[0],
+            hvdc_p_mw=inputs.hvdc_p_mw[0],
+            result=result,
+        )
 
     def _limits(self) -> np.ndarray:
         rule = self.grid.limit_rule
@@ -155,12 +166,15 @@ class ControlProblem:
         g = self.grid
         sp = np.atleast_2d(np.asarray(gen_setpoint_mw, dtype=np.float64))
         if sp.ndim != 2 or sp.shape[1] != g.n_gen:
-            raise ValueError(f"gen_setpoint_mw has shape {np.shape(gen_setpoint_mw)}, grid {g.name!r} needs (B, {g.n_gen})")
+            raise ValueError(
+                f"gen_setpoint_mw has shape {np.shape(gen_setpoint_mw)}, grid {g.name!r} needs (B, {g.n_gen})"
+            )
         inside = (sp >= g.gen_p_min_mw - LIMIT_TOLERANCE_MW) & (sp <= g.gen_p_max_mw + LIMIT_TOLERANCE_MW)
         return (inside | ~g.gen_in_service).all(axis=1)
 
-    def solved(self, result: PowerFlowResult, gen_setpoint_mw: np.ndarray,
-               overflow_count: np.ndarray | None = None) -> np.ndarray:
+    def solved(
+        self, result: PowerFlowResult, gen_setpoint_mw: np.ndarray, overflow_count: np.ndarray | None = None
+    ) -> np.ndarray:
         """(B,) the success criterion: converged, no monitored element above its limit, |delta f| within
         tolerance, and every in-service unit's dispatched setpoint within [Pmin, Pmax].
 
@@ -178,8 +192,10 @@ class ControlProblem:
             raise TypeError("solved() needs the rows' dispatched gen_setpoint_mw (B, n_gen) to check unit limits")
         sp = np.atleast_2d(np.asarray(gen_setpoint_mw, dtype=np.float64))
         if sp.shape != (result.converged.shape[0], self.grid.n_gen):
-            raise ValueError(f"gen_setpoint_mw has shape {np.shape(gen_setpoint_mw)}, the result has "
-                             f"{result.converged.shape[0]} row(s) of {self.grid.n_gen} units")
+            raise ValueError(
+                f"gen_setpoint_mw has shape {np.shape(gen_setpoint_mw)}, the result has "
+                f"{result.converged.shape[0]} row(s) of {self.grid.n_gen} units"
+            )
         count = self.overflow_count(result) if overflow_count is None else overflow_count
         return result.converged & (count == 0) & self.frequency_ok(result) & self.units_within_limits(sp)
 

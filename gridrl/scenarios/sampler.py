@@ -11,6 +11,7 @@ A snapshot's life:
 Topology changes (one branch out, drawn from the candidates) apply to the whole snapshot, as the
 paper's historical snapshots reflect the topology they were taken in.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -26,7 +27,8 @@ class SnapshotBatch:
     """N sampled snapshots. Arrays have leading dimension N (case row order inside).
 
     Inputs: load_p_mw, load_q_mvar (N, n_load); gen_setpoint_mw (N, n_gen) pre-disturbance setpoints;
-    hvdc_pre_mw, hvdc_post_mw (N, n_hvdc); branch_outage (N,) (-1: none); blocked_hvdc (N,) index;
+    hvdc_p_mw (N, n_hvdc) what each HVDC infeed delivers after the block (pre_hvdc_p_mw: before it);
+    branch_outage (N,) (-1: none); blocked_hvdc (N,) index;
     blocked_poles (N,); lost_mw (N,).
     Solved states: pre, post, benchmark (``PowerFlowResult``); benchmark_setpoint_mw (N, n_gen).
     """
@@ -34,8 +36,8 @@ class SnapshotBatch:
     load_p_mw: np.ndarray
     load_q_mvar: np.ndarray
     gen_setpoint_mw: np.ndarray
-    hvdc_pre_mw: np.ndarray
-    hvdc_post_mw: np.ndarray
+    pre_hvdc_p_mw: np.ndarray
+    hvdc_p_mw: np.ndarray
     branch_outage: np.ndarray
     blocked_hvdc: np.ndarray
     blocked_poles: np.ndarray
@@ -45,12 +47,17 @@ class SnapshotBatch:
     benchmark: PowerFlowResult
     benchmark_setpoint_mw: np.ndarray
 
-    def post_inputs(self, gen_setpoint_mw: np.ndarray | None = None, load_p_mw: np.ndarray | None = None) -> PowerFlowInputs:
+    def post_inputs(
+        self, gen_setpoint_mw: np.ndarray | None = None, load_p_mw: np.ndarray | None = None
+    ) -> PowerFlowInputs:
         """Power-flow inputs of the post-disturbance state, optionally with new setpoints or demand."""
         return PowerFlowInputs(
-            load_p_mw=self.load_p_mw if load_p_mw is None else load_p_mw, load_q_mvar=self.load_q_mvar,
+            load_p_mw=self.load_p_mw if load_p_mw is None else load_p_mw,
+            load_q_mvar=self.load_q_mvar,
             gen_p_mw=self.gen_setpoint_mw if gen_setpoint_mw is None else gen_setpoint_mw,
-            hvdc_p_mw=self.hvdc_post_mw, branch_outage=self.branch_outage)
+            hvdc_p_mw=self.hvdc_p_mw,
+            branch_outage=self.branch_outage,
+        )
 
 
 def outage_candidates(problem: ControlProblem) -> np.ndarray:
@@ -99,9 +106,17 @@ class SnapshotSampler:
         hvdc_pre = np.repeat(nominal.hvdc_p_mw[None], n, axis=0)
         hvdc_post = hvdc_pre.copy()
         hvdc_post[np.arange(n), blocked] -= lost
-        return dict(load_p_mw=load_p, load_q_mvar=load_q, gen_p_mw=gen_p, hvdc_pre_mw=hvdc_pre,
-                    hvdc_post_mw=hvdc_post, branch_outage=outage, blocked_hvdc=blocked,
-                    blocked_poles=blocked_poles, lost_mw=lost)
+        return dict(
+            load_p_mw=load_p,
+            load_q_mvar=load_q,
+            gen_p_mw=gen_p,
+            pre_hvdc_p_mw=hvdc_pre,
+            hvdc_p_mw=hvdc_post,
+            branch_outage=outage,
+            blocked_hvdc=blocked,
+            blocked_poles=blocked_poles,
+            lost_mw=lost,
+        )
 
     def sample(self, n: int, rng: np.random.Generator) -> SnapshotBatch:
         """Draw and solve ``n`` snapshots (pre, post and benchmark states)."""
@@ -110,18 +125,37 @@ class SnapshotSampler:
 
     def solve_inputs(self, d: dict[str, np.ndarray]) -> SnapshotBatch:
         p = self.problem
-        pre = p.solve(PowerFlowInputs(load_p_mw=d["load_p_mw"], load_q_mvar=d["load_q_mvar"], gen_p_mw=d["gen_p_mw"],
-                                      hvdc_p_mw=d["hvdc_pre_mw"], branch_outage=d["branch_outage"]))
+        pre = p.solve(
+            PowerFlowInputs(
+                load_p_mw=d["load_p_mw"],
+                load_q_mvar=d["load_q_mvar"],
+                gen_p_mw=d["gen_p_mw"],
+                hvdc_p_mw=d["pre_hvdc_p_mw"],
+                branch_outage=d["branch_outage"],
+            )
+        )
         # the pre-disturbance state is balanced: its solved outputs are the setpoints, clipped to the unit
         # limits (a unit at Pmax can take a little primary response above it; out-of-service units stay 0,
         # their limits being [0, 0]) so that every snapshot starts from a dispatch the units can hold
         g = p.grid
-        setpoint = np.clip(np.where(pre.converged[:, None], pre.gen_p_mw, d["gen_p_mw"]), g.gen_p_min_mw, g.gen_p_max_mw)
+        setpoint = np.clip(
+            np.where(pre.converged[:, None], pre.gen_p_mw, d["gen_p_mw"]), g.gen_p_min_mw, g.gen_p_max_mw
+        )
         batch = SnapshotBatch(
-            load_p_mw=d["load_p_mw"], load_q_mvar=d["load_q_mvar"], gen_setpoint_mw=setpoint,
-            hvdc_pre_mw=d["hvdc_pre_mw"], hvdc_post_mw=d["hvdc_post_mw"], branch_outage=d["branch_outage"],
-            blocked_hvdc=d["blocked_hvdc"], blocked_poles=d["blocked_poles"], lost_mw=d["lost_mw"],
-            pre=pre, post=None, benchmark=None, benchmark_setpoint_mw=None)  # type: ignore[arg-type]
+            load_p_mw=d["load_p_mw"],
+            load_q_mvar=d["load_q_mvar"],
+            gen_setpoint_mw=setpoint,
+            pre_hvdc_p_mw=d["pre_hvdc_p_mw"],
+            hvdc_p_mw=d["hvdc_p_mw"],
+            branch_outage=d["branch_outage"],
+            blocked_hvdc=d["blocked_hvdc"],
+            blocked_poles=d["blocked_poles"],
+            lost_mw=d["lost_mw"],
+            pre=pre,
+            post=None,
+            benchmark=None,
+            benchmark_setpoint_mw=None,
+        )  # type: ignore[arg-type]
         batch.post = p.solve(batch.post_inputs())
         imbalance = np.where(batch.post.converged, batch.post.primary_response_mw, d["lost_mw"])
         batch.benchmark_setpoint_mw = p.benchmark_setpoints(setpoint, imbalance)

@@ -1,4 +1,5 @@
 """``make_*`` builders that the Hydra recipes wire together (networks, loss, env, collector, buffer)."""
+
 from __future__ import annotations
 
 import copy
@@ -18,8 +19,15 @@ from gridrl.objectives import SACLagrangianLoss
 ACTIVATIONS = {"relu": nn.ReLU, "tanh": nn.Tanh, "elu": nn.ELU}
 
 #: keys a transition needs for learning; the physical quantities stay out of the replay buffer
-TRANSITION_KEYS = ("observation", "action", ("next", "observation"), ("next", "reward"), ("next", "cost"),
-                   ("next", "done"), ("next", "terminated"))
+TRANSITION_KEYS = (
+    "observation",
+    "action",
+    ("next", "observation"),
+    ("next", "reward"),
+    ("next", "cost"),
+    ("next", "done"),
+    ("next", "terminated"),
+)
 
 
 class NormalizedMLP(nn.Module):
@@ -81,19 +89,38 @@ class PolicyAverage:
 def make_actor(obs_size: int, n_actions: int, hidden: list[int], activation: str = "relu") -> ProbabilisticActor:
     """Tanh-Gaussian policy on ``observation``; actions in [-1, 1]^n_actions."""
     net = nn.Sequential(
-        NormalizedMLP(MLP(in_features=obs_size, out_features=2 * n_actions, num_cells=list(hidden),
-                          activation_class=ACTIVATIONS[activation]), obs_size),
-        NormalParamExtractor(scale_mapping="biased_softplus_1.0", scale_lb=1e-4))
+        NormalizedMLP(
+            MLP(
+                in_features=obs_size,
+                out_features=2 * n_actions,
+                num_cells=list(hidden),
+                activation_class=ACTIVATIONS[activation],
+            ),
+            obs_size,
+        ),
+        NormalParamExtractor(scale_mapping="biased_softplus_1.0", scale_lb=1e-4),
+    )
     module = TensorDictModule(net, in_keys=["observation"], out_keys=["loc", "scale"])
-    return ProbabilisticActor(module, in_keys=["loc", "scale"], spec=None, distribution_class=TanhNormal,
-                              distribution_kwargs={"low": -1.0, "high": 1.0}, return_log_prob=False,
-                              default_interaction_type="random")
+    return ProbabilisticActor(
+        module,
+        in_keys=["loc", "scale"],
+        spec=None,
+        distribution_class=TanhNormal,
+        distribution_kwargs={"low": -1.0, "high": 1.0},
+        return_log_prob=False,
+        default_interaction_type="random",
+    )
 
 
-def make_qvalue(obs_size: int, n_actions: int, hidden: list[int], activation: str = "relu",
-                out_key: str = "state_action_value") -> ValueOperator:
-    net = MLP(in_features=obs_size + n_actions, out_features=1, num_cells=list(hidden),
-              activation_class=ACTIVATIONS[activation])
+def make_qvalue(
+    obs_size: int, n_actions: int, hidden: list[int], activation: str = "relu", out_key: str = "state_action_value"
+) -> ValueOperator:
+    net = MLP(
+        in_features=obs_size + n_actions,
+        out_features=1,
+        num_cells=list(hidden),
+        activation_class=ACTIVATIONS[activation],
+    )
     return ValueOperator(NormalizedMLP(net, obs_size), in_keys=["observation", "action"], out_keys=[out_key])
 
 
@@ -102,8 +129,9 @@ def make_value(obs_size: int, hidden: list[int], activation: str = "relu") -> Va
     return ValueOperator(NormalizedMLP(net, obs_size), in_keys=["observation"], out_keys=["state_value"])
 
 
-def make_loss(algo, obs_size: int, n_actions: int, horizon: int,
-              obs_stats: tuple[torch.Tensor, torch.Tensor] | None = None):
+def make_loss(
+    algo, obs_size: int, n_actions: int, horizon: int, obs_stats: tuple[torch.Tensor, torch.Tensor] | None = None
+):
     """Actor, ``SACLagrangianLoss`` (lambda frozen at 0 for plain SAC) and its ``SoftUpdate``.
 
     obs_stats: (mean, std) that every network standardises its observation with (set before the
@@ -124,28 +152,44 @@ def make_loss(algo, obs_size: int, n_actions: int, horizon: int,
         probe = TensorDict({"observation": torch.zeros(1, obs_size)}, [1])
         actor(probe)
     loss = SACLagrangianLoss(
-        actor, qvalue, value, cost_limit=float(algo.cost_limit), cost_horizon=int(horizon),
-        cost_qvalue_network=cost_qvalue, num_qvalue_nets=2, alpha_init=float(algo.alpha),
+        actor,
+        qvalue,
+        value,
+        cost_limit=float(algo.cost_limit),
+        cost_horizon=int(horizon),
+        cost_qvalue_network=cost_qvalue,
+        num_qvalue_nets=2,
+        alpha_init=float(algo.alpha),
         fixed_alpha=bool(algo.fixed_alpha),
         target_entropy=-float(n_actions) if algo.target_entropy == "auto" else float(algo.target_entropy),
         lagrange_init=float(algo.lagrange_init) if algo.safe else 0.0,
         lagrange_updater=algo.lagrange_updater if algo.safe else "fixed",  # plain SAC: lambda stays 0
         lagrange_lr=float(algo.lagrange_lr) if algo.lagrange_lr is not None else None,
-        cost_estimate=algo.cost_estimate, delay_actor=False, delay_qvalue=True)
+        cost_estimate=algo.cost_estimate,
+        delay_actor=False,
+        delay_qvalue=True,
+    )
     loss.make_value_estimator(gamma=float(algo.gamma))
     updater = SoftUpdate(loss, tau=float(algo.tau))
     return actor, loss, updater
 
 
 def make_train_env(grid, problem, env_cfg, dataset=None, seed: int = 0):
-    base = FrequencyControlEnv(grid, dataset=dataset, batch_size=(int(env_cfg.batch_size),),
-                               max_steps=int(env_cfg.max_steps), freq_tolerance_hz=float(env_cfg.freq_tolerance_hz),
-                               seed=seed, problem=problem)
+    base = FrequencyControlEnv(
+        grid,
+        dataset=dataset,
+        batch_size=(int(env_cfg.batch_size),),
+        max_steps=int(env_cfg.max_steps),
+        freq_tolerance_hz=float(env_cfg.freq_tolerance_hz),
+        seed=seed,
+        problem=problem,
+    )
     return make_env(base, reward=dict(env_cfg.reward))
 
 
-def make_collector(env_fn, policy, collector_cfg, total_frames: int, init_random_frames: int,
-                   snapshot_state: dict | None = None):
+def make_collector(
+    env_fn, policy, collector_cfg, total_frames: int, init_random_frames: int, snapshot_state: dict | None = None
+):
     """``Collector`` on one env process, ``MultiSyncCollector`` when ``num_workers > 1``.
 
     snapshot_state: a ``FrequencyControlEnv.snapshot_state`` from a checkpoint, restored before the
@@ -153,8 +197,13 @@ def make_collector(env_fn, policy, collector_cfg, total_frames: int, init_random
     (single-process collector only).
     """
     # the policy reads only "observation": no InitTracker or other policy-side transforms to register
-    common = dict(frames_per_batch=int(collector_cfg.frames_per_batch), total_frames=total_frames,
-                  init_random_frames=init_random_frames, device="cpu", auto_register_policy_transforms=False)
+    common = dict(
+        frames_per_batch=int(collector_cfg.frames_per_batch),
+        total_frames=total_frames,
+        init_random_frames=init_random_frames,
+        device="cpu",
+        auto_register_policy_transforms=False,
+    )
     if int(collector_cfg.num_workers) > 1:
         return MultiSyncCollector([EnvCreator(env_fn)] * int(collector_cfg.num_workers), policy, **common)
     env = env_fn()

@@ -1,5 +1,6 @@
 """Checkpoints and policy files: tensors plus plain metadata, written atomically, read with
 ``torch.load(weights_only=True)`` so that no code runs from a file someone hands over."""
+
 from __future__ import annotations
 
 import os
@@ -45,12 +46,18 @@ def read_checkpoint(path: str | Path) -> dict:
     except Exception as err:  # the unpickler's refusal, zip reader errors, EOFError, OSError
         found = re.search(r"Unsupported global: GLOBAL (\S+)", str(err))
         if isinstance(err, pickle.UnpicklingError) and found:
-            raise CheckpointError(f"{path}: refused: it holds objects other than tensors and plain data ({found.group(1)}), "
-                                  "which could run code when loaded") from None
+            raise CheckpointError(
+                f"{path}: refused: it holds objects other than tensors and plain data ({found.group(1)}), "
+                "which could run code when loaded"
+            ) from None
         lines = [line.strip() for line in str(err).splitlines() if line.strip()]
-        detail = lines[-2] if isinstance(err, pickle.UnpicklingError) and len(lines) > 1 else (lines or ["end of file"])[0]
-        raise CheckpointError(f"{path}: unreadable, truncated or corrupt ({type(err).__name__}: {detail[:120]}); "
-                              "delete it to start afresh") from None
+        detail = (
+            lines[-2] if isinstance(err, pickle.UnpicklingError) and len(lines) > 1 else (lines or ["end of file"])[0]
+        )
+        raise CheckpointError(
+            f"{path}: unreadable, truncated or corrupt ({type(err).__name__}: {detail[:120]}); "
+            "delete it to start afresh"
+        ) from None
     if not isinstance(state, dict):
         raise CheckpointError(f"{path}: not a gridrl checkpoint (holds a {type(state).__name__}, not a mapping)")
     return state
@@ -62,7 +69,8 @@ def check_layout(path: Path, meta: dict, fingerprint: str, obs_size: int, n_acti
         raise CheckpointMismatchError(
             f"{path}: made for grid {meta.get('grid')!r} (fingerprint {meta.get('fingerprint')}, observation size "
             f"{meta.get('obs_size')}, {meta.get('n_actions')} actions), not for {target} (fingerprint {fingerprint}, "
-            f"observation size {obs_size}, {n_actions} actions)")
+            f"observation size {obs_size}, {n_actions} actions)"
+        )
 
 
 def save_policy(path: Path, actor, meta: dict, config: dict) -> None:

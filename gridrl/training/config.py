@@ -1,4 +1,5 @@
 """The train recipe's config: validation before any work, the grid it names, the learning-rate schedule."""
+
 from __future__ import annotations
 
 import math
@@ -29,8 +30,16 @@ def check_integer(cfg, key: str, low: int | None = None) -> None:
         raise ConfigError(f"config {key}={value!r}: must be an integer" + (f" >= {low}" if low is not None else ""))
 
 
-def check_number(cfg, key: str, low: float | None = None, high: float | None = None, *, open_low: bool = False,
-                 open_high: bool = False, optional: bool = False) -> None:
+def check_number(
+    cfg,
+    key: str,
+    low: float | None = None,
+    high: float | None = None,
+    *,
+    open_low: bool = False,
+    open_high: bool = False,
+    optional: bool = False,
+) -> None:
     """``key`` holds a finite number in [low, high] (``open_*``: the bound excluded); None allowed if ``optional``."""
     value = OmegaConf.select(cfg, key)
     if value is None and optional:
@@ -44,8 +53,10 @@ def check_number(cfg, key: str, low: float | None = None, high: float | None = N
         lo = "" if low is None else f"{'>' if open_low else '>='} {low}"
         hi = "" if high is None else f"{'<' if open_high else '<='} {high}"
         rule = " and ".join(r for r in (lo, hi) if r)
-        raise ConfigError(f"config {key}={value!r}: must be a finite number{' ' + rule if rule else ''}"
-                          + (" or null" if optional else ""))
+        raise ConfigError(
+            f"config {key}={value!r}: must be a finite number{' ' + rule if rule else ''}"
+            + (" or null" if optional else "")
+        )
 
 
 def check_choice(cfg, key: str, allowed) -> None:
@@ -58,17 +69,38 @@ def validate_config(cfg: DictConfig) -> None:
     unknown keys and groups). Raises ``ConfigError``."""
     for key in ("seed", "dataset.seed"):
         check_integer(cfg, key, low=0)
-    for key in ("collector.frames_per_batch", "collector.total_frames", "optim.batch_size", "buffer.size",
-                "eval.every_frames", "eval.n_snapshots", "env.batch_size", "env.max_steps", "dataset.n_test",
-                "dataset.n_workers", "torch_threads", "collector.num_workers"):
+    for key in (
+        "collector.frames_per_batch",
+        "collector.total_frames",
+        "optim.batch_size",
+        "buffer.size",
+        "eval.every_frames",
+        "eval.n_snapshots",
+        "env.batch_size",
+        "env.max_steps",
+        "dataset.n_test",
+        "dataset.n_workers",
+        "torch_threads",
+        "collector.num_workers",
+    ):
         check_integer(cfg, key, low=1)
     check_integer(cfg, "collector.init_random_frames", low=0)
     check_integer(cfg, "algo.normalize_observation", low=0)
     if cfg.buffer.size < cfg.optim.batch_size:
-        raise ConfigError(f"config buffer.size={cfg.buffer.size}: smaller than optim.batch_size={cfg.optim.batch_size}, "
-                          "so no batch could ever be sampled")
-    for key in ("optim.lr", "optim.utd_ratio", "env.freq_tolerance_hz", "algo.alpha", "env.reward.e1", "env.reward.e2",
-                "env.reward.e3", "env.reward.e4"):
+        raise ConfigError(
+            f"config buffer.size={cfg.buffer.size}: smaller than optim.batch_size={cfg.optim.batch_size}, "
+            "so no batch could ever be sampled"
+        )
+    for key in (
+        "optim.lr",
+        "optim.utd_ratio",
+        "env.freq_tolerance_hz",
+        "algo.alpha",
+        "env.reward.e1",
+        "env.reward.e2",
+        "env.reward.e3",
+        "env.reward.e4",
+    ):
         check_number(cfg, key, low=0, open_low=True)
     check_number(cfg, "optim.lr_end", low=0, open_low=True, optional=True)
     check_number(cfg, "algo.lagrange_lr", low=0, open_low=True, optional=True)
@@ -84,10 +116,16 @@ def validate_config(cfg: DictConfig) -> None:
     hidden = OmegaConf.select(cfg, "algo.hidden")
     if not hidden or any(not isinstance(h, int) or isinstance(h, bool) or h < 1 for h in hidden):
         raise ConfigError(f"config algo.hidden={hidden!r}: must be a non-empty list of positive layer widths")
-    for key, allowed in {"env.reward.variant": REWARD_VARIANTS, "env.reward.c_sys": C_SYS_KEYS,
-                         "algo.lagrange_updater": LAGRANGE_UPDATERS, "algo.cost_estimate": COST_ESTIMATES,
-                         "algo.activation": tuple(ACTIVATIONS), "algo.safe": (True, False),
-                         "algo.value_network": (True, False), "algo.fixed_alpha": (True, False)}.items():
+    for key, allowed in {
+        "env.reward.variant": REWARD_VARIANTS,
+        "env.reward.c_sys": C_SYS_KEYS,
+        "algo.lagrange_updater": LAGRANGE_UPDATERS,
+        "algo.cost_estimate": COST_ESTIMATES,
+        "algo.activation": tuple(ACTIVATIONS),
+        "algo.safe": (True, False),
+        "algo.value_network": (True, False),
+        "algo.fixed_alpha": (True, False),
+    }.items():
         check_choice(cfg, key, allowed)
     if cfg.dataset.path and not Path(cfg.dataset.path).exists():
         raise ConfigError(f"config dataset.path={cfg.dataset.path!r}: no such dataset")

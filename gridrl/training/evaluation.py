@@ -1,4 +1,5 @@
 """Deterministic evaluation of a policy on a dataset split (the paper's testing phase)."""
+
 from __future__ import annotations
 
 import platform
@@ -49,8 +50,9 @@ def decision_time_ms(policy, observation: torch.Tensor, repeats: int = 50) -> fl
 
 
 @torch.no_grad()
-def evaluate_policy(policy, grid, problem, split: TensorDictBase, env_cfg, max_snapshots: int | None = None,
-                    batch_size: int = 500) -> dict:
+def evaluate_policy(
+    policy, grid, problem, split: TensorDictBase, env_cfg, max_snapshots: int | None = None, batch_size: int = 500
+) -> dict:
     """Run ``policy`` deterministically on the first ``max_snapshots`` of ``split``.
 
     Returns aggregate figures (``success_rate`` in [0, 1], unsolved counts w.r.t. frequency and
@@ -59,11 +61,32 @@ def evaluate_policy(policy, grid, problem, split: TensorDictBase, env_cfg, max_s
     """
     n = split.batch_size[0] if max_snapshots is None else min(max_snapshots, split.batch_size[0])
     batch = min(batch_size, n)
-    base = FrequencyControlEnv(grid, dataset=split[:n], batch_size=(batch,), max_steps=int(env_cfg.max_steps),
-                               freq_tolerance_hz=float(env_cfg.freq_tolerance_hz), sequential=True, problem=problem)
+    base = FrequencyControlEnv(
+        grid,
+        dataset=split[:n],
+        batch_size=(batch,),
+        max_steps=int(env_cfg.max_steps),
+        freq_tolerance_hz=float(env_cfg.freq_tolerance_hz),
+        sequential=True,
+        problem=problem,
+    )
     env = make_env(base, reward=dict(env_cfg.reward))
-    per = {k: [] for k in ("episode_reward", "episode_cost", "freq_ok", "flows_ok", "solved", "overflow_count",
-                           "loss_mw", "benchmark_loss_mw", "freq_dev_hz", "converged", "snapshot_index")}
+    per = {
+        k: []
+        for k in (
+            "episode_reward",
+            "episode_cost",
+            "freq_ok",
+            "flows_ok",
+            "solved",
+            "overflow_count",
+            "loss_mw",
+            "benchmark_loss_mw",
+            "freq_dev_hz",
+            "converged",
+            "snapshot_index",
+        )
+    }
     done_rows = 0
     tol = float(env_cfg.freq_tolerance_hz)
     with set_exploration_type(ExplorationType.DETERMINISTIC):
@@ -74,11 +97,15 @@ def evaluate_policy(policy, grid, problem, split: TensorDictBase, env_cfg, max_s
             sl = slice(0, take)
             # the state after the episode's last action, whether it ended early or not
             done = rollout["next", "done"].squeeze(-1)
-            first_done = torch.where(done.any(-1), done.float().argmax(-1), torch.full(done.shape[:1], done.shape[-1] - 1))
+            first_done = torch.where(
+                done.any(-1), done.float().argmax(-1), torch.full(done.shape[:1], done.shape[-1] - 1)
+            )
             final = rollout["next"][torch.arange(batch), first_done]
             per["episode_reward"].append(final["episode_reward"][sl, 0].numpy())
             per["episode_cost"].append(final["episode_cost"][sl, 0].numpy())
-            per["freq_ok"].append((final["freq_dev_hz"][sl, 0].abs() <= tol).numpy() & final["converged"][sl, 0].numpy())
+            per["freq_ok"].append(
+                (final["freq_dev_hz"][sl, 0].abs() <= tol).numpy() & final["converged"][sl, 0].numpy()
+            )
             per["flows_ok"].append((final["overflow_count"][sl, 0] == 0).numpy() & final["converged"][sl, 0].numpy())
             per["solved"].append(final["solved"][sl, 0].numpy())
             per["overflow_count"].append(final["overflow_count"][sl, 0].numpy())

@@ -1,6 +1,7 @@
 """The SSAC training loop: collector -> replay buffer -> SACLagrangianLoss, with periodic deterministic
 evaluation on held-out snapshots, CSV + TensorBoard logs, and atomic checkpoints from which a killed
 run continues (not replays) its own course."""
+
 from __future__ import annotations
 
 import csv
@@ -16,18 +17,46 @@ from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict
 from tqdm.auto import tqdm
 
-from gridrl.scenarios.dataset import grid_fingerprint, load_dataset, make_dataset, DatasetConfig
+from gridrl.scenarios.dataset import DatasetConfig, grid_fingerprint, load_dataset, make_dataset
 from gridrl.scenarios.problem import ControlProblem
-from gridrl.training.builders import (TRANSITION_KEYS, PolicyAverage, make_collector, make_loss, make_replay_buffer,
-                                     make_train_env, observation_statistics)
-from gridrl.training.checkpoint import (CHECKPOINT, POLICY_FILE, CheckpointError, CheckpointMismatchError,
-                                        check_layout, read_checkpoint, save_checkpoint, save_policy)
+from gridrl.training.builders import (
+    TRANSITION_KEYS,
+    PolicyAverage,
+    make_collector,
+    make_loss,
+    make_replay_buffer,
+    make_train_env,
+    observation_statistics,
+)
+from gridrl.training.checkpoint import (
+    CHECKPOINT,
+    POLICY_FILE,
+    CheckpointError,
+    CheckpointMismatchError,
+    check_layout,
+    read_checkpoint,
+    save_checkpoint,
+    save_policy,
+)
 from gridrl.training.config import annealed_lr, grid_from_cfg, validate_config
 from gridrl.training.evaluation import decision_time_ms, evaluate_policy, hardware
 
-LOG_FIELDS = ("frames", "eval_success_rate", "eval_return", "eval_cost", "eval_unsolved_frequency",
-              "eval_unsolved_flows", "train_cost_cumulative", "lagrange", "lr", "loss_actor", "loss_qvalue",
-              "loss_cost_qvalue", "alpha", "seconds")
+LOG_FIELDS = (
+    "frames",
+    "eval_success_rate",
+    "eval_return",
+    "eval_cost",
+    "eval_unsolved_frequency",
+    "eval_unsolved_flows",
+    "train_cost_cumulative",
+    "lagrange",
+    "lr",
+    "loss_actor",
+    "loss_qvalue",
+    "loss_cost_qvalue",
+    "alpha",
+    "seconds",
+)
 
 
 def eval_dataset(cfg: DictConfig, grid, problem: ControlProblem | None = None):
@@ -38,14 +67,21 @@ def eval_dataset(cfg: DictConfig, grid, problem: ControlProblem | None = None):
     else:
         out = Path(cfg.dataset.cache_dir) / f"{grid.name}_test{cfg.dataset.n_test}_s{cfg.dataset.seed}"
         if not (out / "meta.json").is_file():
-            config = DatasetConfig(n_snapshots=int(cfg.dataset.n_test) + 1, test_size=int(cfg.dataset.n_test),
-                                   seed=int(cfg.dataset.seed), oracle=bool(cfg.dataset.oracle),
-                                   n_workers=int(cfg.dataset.n_workers), freq_tolerance_hz=float(cfg.env.freq_tolerance_hz))
+            config = DatasetConfig(
+                n_snapshots=int(cfg.dataset.n_test) + 1,
+                test_size=int(cfg.dataset.n_test),
+                seed=int(cfg.dataset.seed),
+                oracle=bool(cfg.dataset.oracle),
+                n_workers=int(cfg.dataset.n_workers),
+                freq_tolerance_hz=float(cfg.env.freq_tolerance_hz),
+            )
             make_dataset(grid, config, out_dir=out, progress=False)
     _, test, meta = load_dataset(out)
     if problem is not None and meta.get("fingerprint") != grid_fingerprint(problem):
-        raise CheckpointMismatchError(f"dataset {out}: made for fingerprint {meta.get('fingerprint')}, "
-                                      f"grid {grid.name} has {grid_fingerprint(problem)}")
+        raise CheckpointMismatchError(
+            f"dataset {out}: made for fingerprint {meta.get('fingerprint')}, "
+            f"grid {grid.name} has {grid_fingerprint(problem)}"
+        )
     return test, meta
 
 
@@ -88,8 +124,11 @@ class Learner:
         return out.detach()
 
     def state_dict(self) -> dict:
-        return {"loss": self.loss.state_dict(), "optim": self.optim.state_dict(),
-                "policy_average": self.average.actor.state_dict() if self.average is not None else None}
+        return {
+            "loss": self.loss.state_dict(),
+            "optim": self.optim.state_dict(),
+            "policy_average": self.average.actor.state_dict() if self.average is not None else None,
+        }
 
     def load_state_dict(self, state: dict) -> None:
         self.loss.load_state_dict(state["loss"])
@@ -100,11 +139,17 @@ class Learner:
 
 
 def make_learner(cfg: DictConfig, obs_size: int, n_actions: int, obs_stats) -> Learner:
-    actor, loss, target_updater = make_loss(cfg.algo, obs_size, n_actions, horizon=int(cfg.env.max_steps),
-                                            obs_stats=obs_stats)
+    actor, loss, target_updater = make_loss(
+        cfg.algo, obs_size, n_actions, horizon=int(cfg.env.max_steps), obs_stats=obs_stats
+    )
     decay = float(cfg.algo.get("policy_average_decay") or 0.0)
-    return Learner(actor, loss, target_updater, torch.optim.Adam(loss.optimizer_param_groups(), lr=float(cfg.optim.lr)),
-                   PolicyAverage(actor, decay) if decay > 0 else None)
+    return Learner(
+        actor,
+        loss,
+        target_updater,
+        torch.optim.Adam(loss.optimizer_param_groups(), lr=float(cfg.optim.lr)),
+        PolicyAverage(actor, decay) if decay > 0 else None,
+    )
 
 
 def buffer_state(buffer, keep_data: bool = True) -> dict:
@@ -112,8 +157,11 @@ def buffer_state(buffer, keep_data: bool = True) -> dict:
     ``keep_data``) and its write position."""
     if not keep_data:
         return {"data": None, "cursor": 0, "write_count": 0}
-    return {"data": buffer[:].to_dict() if len(buffer) else None, "cursor": int(buffer._writer._cursor),
-            "write_count": int(buffer._writer._write_count)}
+    return {
+        "data": buffer[:].to_dict() if len(buffer) else None,
+        "cursor": int(buffer._writer._cursor),
+        "write_count": int(buffer._writer._write_count),
+    }
 
 
 def load_buffer_state(buffer, state: dict) -> None:
@@ -183,23 +231,35 @@ def read_resume_state(path: Path) -> dict | None:
     state = read_checkpoint(path)
     missing = {"learner", "buffer", "progress", "torch_rng", "meta"} - set(state)
     if missing:
-        raise CheckpointError(f"{path}: not a training checkpoint of this gridrl version (missing {sorted(missing)}); "
-                              "delete it to start afresh")
+        raise CheckpointError(
+            f"{path}: not a training checkpoint of this gridrl version (missing {sorted(missing)}); "
+            "delete it to start afresh"
+        )
     return state
 
 
 def evaluation_row(cfg: DictConfig, setup, progress: Progress, last: dict, elapsed_s: float) -> dict:
     """One periodic evaluation on ``eval.n_snapshots`` held-out snapshots, as a ``progress.csv`` row."""
     learner = setup.learner
-    ev = evaluate_policy(learner.policy, setup.grid, setup.problem, setup.test, cfg.env,
-                         max_snapshots=int(cfg.eval.n_snapshots))
-    return {"frames": progress.frames, "eval_success_rate": ev["success_rate"], "eval_return": ev["mean_return"],
-            "eval_cost": ev["mean_cost"], "eval_unsolved_frequency": ev["unsolved_frequency"],
-            "eval_unsolved_flows": ev["unsolved_flows"], "train_cost_cumulative": progress.train_cost,
-            "lagrange": last.get("lagrange", float(learner.loss.lagrange)),
-            "lr": learner.optim.param_groups[0]["lr"], "loss_actor": last.get("loss_actor"),
-            "loss_qvalue": last.get("loss_qvalue"), "loss_cost_qvalue": last.get("loss_cost_qvalue"),
-            "alpha": last.get("alpha"), "seconds": elapsed_s}
+    ev = evaluate_policy(
+        learner.policy, setup.grid, setup.problem, setup.test, cfg.env, max_snapshots=int(cfg.eval.n_snapshots)
+    )
+    return {
+        "frames": progress.frames,
+        "eval_success_rate": ev["success_rate"],
+        "eval_return": ev["mean_return"],
+        "eval_cost": ev["mean_cost"],
+        "eval_unsolved_frequency": ev["unsolved_frequency"],
+        "eval_unsolved_flows": ev["unsolved_flows"],
+        "train_cost_cumulative": progress.train_cost,
+        "lagrange": last.get("lagrange", float(learner.loss.lagrange)),
+        "lr": learner.optim.param_groups[0]["lr"],
+        "loss_actor": last.get("loss_actor"),
+        "loss_qvalue": last.get("loss_qvalue"),
+        "loss_cost_qvalue": last.get("loss_cost_qvalue"),
+        "alpha": last.get("alpha"),
+        "seconds": elapsed_s,
+    }
 
 
 @dataclass
@@ -225,14 +285,31 @@ def make_setup(cfg: DictConfig) -> Setup:
     probe_env = env_fn()
     obs_size, n_actions = probe_env.base_env.observation_size(), probe_env.base_env.n_actions
     n_stats = int(cfg.algo.normalize_observation)
-    obs_stats = observation_statistics(initial_observations(probe_env, n_stats, seed=int(cfg.seed) + 1_000_003)) \
-        if n_stats else None
+    obs_stats = (
+        observation_statistics(initial_observations(probe_env, n_stats, seed=int(cfg.seed) + 1_000_003))
+        if n_stats
+        else None
+    )
     config = OmegaConf.to_container(cfg, resolve=True)
     config["grid"]["case"] = str(grid.case_path)  # absolute: the run can be re-read from any folder
-    meta = {"grid": grid.name, "fingerprint": grid_fingerprint(problem), "obs_size": obs_size, "n_actions": n_actions,
-            "algo": cfg.algo.name, "seed": int(cfg.seed)}
-    return Setup(grid, problem, test, env_fn, make_learner(cfg, obs_size, n_actions, obs_stats),
-                 make_replay_buffer(cfg.buffer, cfg.optim.batch_size), meta, config)
+    meta = {
+        "grid": grid.name,
+        "fingerprint": grid_fingerprint(problem),
+        "obs_size": obs_size,
+        "n_actions": n_actions,
+        "algo": cfg.algo.name,
+        "seed": int(cfg.seed),
+    }
+    return Setup(
+        grid,
+        problem,
+        test,
+        env_fn,
+        make_learner(cfg, obs_size, n_actions, obs_stats),
+        make_replay_buffer(cfg.buffer, cfg.optim.batch_size),
+        meta,
+        config,
+    )
 
 
 def restore(setup: Setup, resume: dict, path: Path) -> Progress:
@@ -258,17 +335,27 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
     learner, buffer = setup.learner, setup.buffer
     progress = restore(setup, resume, run_dir / CHECKPOINT) if resume is not None else Progress()
     total = int(cfg.collector.total_frames)
-    collector = make_collector(setup.env_fn, learner.actor, cfg.collector, total_frames=max(total - progress.frames, 0),
-                               init_random_frames=max(int(cfg.collector.init_random_frames) - progress.frames, 0),
-                               snapshot_state=resume.get("env") if resume else None)
+    collector = make_collector(
+        setup.env_fn,
+        learner.actor,
+        cfg.collector,
+        total_frames=max(total - progress.frames, 0),
+        init_random_frames=max(int(cfg.collector.init_random_frames) - progress.frames, 0),
+        snapshot_state=resume.get("env") if resume else None,
+    )
     if resume is not None:  # after the collector's first reset, as in the uninterrupted run
         torch.set_rng_state(resume["torch_rng"])
     log = RunLog(run_dir, progress.history, progress.frames)
     every = int(cfg.eval.every_frames)
     next_eval = (progress.frames // every + 1) * every
     start = time.perf_counter() - (progress.history[-1]["seconds"] if progress.history else 0.0)
-    bar = tqdm(total=total, initial=progress.frames, desc=f"{cfg.algo.name} seed {cfg.seed}", unit="step",
-               disable=not cfg.progress)
+    bar = tqdm(
+        total=total,
+        initial=progress.frames,
+        desc=f"{cfg.algo.name} seed {cfg.seed}",
+        unit="step",
+        disable=not cfg.progress,
+    )
     last: dict = {}
     for batch in collector:
         bar.update(progress.collect(batch, buffer, learner.loss, cfg.algo.cost_estimate))
@@ -284,10 +371,18 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
             progress.history.append(row)
             log.write(row)
             bar.set_postfix(success=f"{row['eval_success_rate']:.3f}", lam=f"{row['lagrange']:.3f}")
-            save_checkpoint(run_dir / CHECKPOINT, {
-                "learner": learner.state_dict(), "progress": vars(progress), "torch_rng": torch.get_rng_state(),
-                "env": collector_snapshot_state(collector), "meta": setup.meta, "config": setup.config,
-                "buffer": buffer_state(buffer, keep_data=bool(cfg.checkpoint.save_buffer))})
+            save_checkpoint(
+                run_dir / CHECKPOINT,
+                {
+                    "learner": learner.state_dict(),
+                    "progress": vars(progress),
+                    "torch_rng": torch.get_rng_state(),
+                    "env": collector_snapshot_state(collector),
+                    "meta": setup.meta,
+                    "config": setup.config,
+                    "buffer": buffer_state(buffer, keep_data=bool(cfg.checkpoint.save_buffer)),
+                },
+            )
             setup.problem.engine.reset_solvers()  # what follows depends on the checkpoint only, resumed or not
             if float(cfg.time_budget_s) > 0 and row["seconds"] > float(cfg.time_budget_s):
                 break
@@ -309,10 +404,16 @@ def finish(cfg, run_dir: Path, setup: Setup, progress: Progress, start: float) -
     """The final evaluation on the whole test split, written with the policy into the run folder."""
     policy = setup.learner.policy
     final = evaluate_policy(policy, setup.grid, setup.problem, setup.test, cfg.env)
-    final.update(mean_decision_ms=decision_time_ms(policy, torch.zeros(1, setup.meta["obs_size"])), hardware=hardware(),
-                 seed=int(cfg.seed), algo=cfg.algo.name, train_cost_cumulative=progress.train_cost,
-                 train_frames=progress.frames, dropped_nonfinite_transitions=progress.dropped,
-                 train_seconds=progress.history[-1]["seconds"] if progress.history else time.perf_counter() - start)
+    final.update(
+        mean_decision_ms=decision_time_ms(policy, torch.zeros(1, setup.meta["obs_size"])),
+        hardware=hardware(),
+        seed=int(cfg.seed),
+        algo=cfg.algo.name,
+        train_cost_cumulative=progress.train_cost,
+        train_frames=progress.frames,
+        dropped_nonfinite_transitions=progress.dropped,
+        train_seconds=progress.history[-1]["seconds"] if progress.history else time.perf_counter() - start,
+    )
     np.savez(run_dir / "eval_per_snapshot.npz", **final.pop("per_snapshot"))
     save_policy(run_dir / POLICY_FILE, policy, setup.meta, setup.config)
     (run_dir / "result.json").write_text(json.dumps(final, indent=2))
