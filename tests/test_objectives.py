@@ -668,21 +668,19 @@ def test_plain_sac_never_moves_lambda_whatever_the_updater(updater):
             "safe": False,
         }
     )
-    _, loss, _ = make_training_loss(algo, OBS_DIM, ACTION_DIM, horizon=1)
-    optim = torch.optim.Adam(loss.optimizer_param_groups(), lr=0.1)
-    for step in range(20):
-        out = loss(make_batch(cost=5.0, seed=step))
-        optim.zero_grad()
-        sum(v for k, v in out.items() if k.startswith("loss_")).backward()
-        optim.step()
-        assert float(out["lagrange"]) == 0.0
-    assert float(loss.lagrange) == 0.0
+
+    def lambdas_while_training() -> list[float]:
+        _, loss, _ = make_training_loss(algo, OBS_DIM, ACTION_DIM, horizon=1)
+        optim = torch.optim.Adam(loss.optimizer_param_groups(), lr=0.1)
+        seen = []
+        for step in range(20):
+            out = loss(make_batch(cost=5.0, seed=step))
+            optim.zero_grad()
+            sum(v for k, v in out.items() if k.startswith("loss_")).backward()
+            optim.step()
+            seen.append(float(out["lagrange"]))
+        return seen + [float(loss.lagrange)]
+
+    assert set(lambdas_while_training()) == {0.0}
     algo.safe = True  # the same settings with the constraint on do move it
-    _, safe, _ = make_training_loss(algo, OBS_DIM, ACTION_DIM, horizon=1)
-    optim = torch.optim.Adam(safe.optimizer_param_groups(), lr=0.1)
-    for step in range(20):
-        out = safe(make_batch(cost=5.0, seed=step))
-        optim.zero_grad()
-        sum(v for k, v in out.items() if k.startswith("loss_")).backward()
-        optim.step()
-    assert float(safe.lagrange) > 1.0
+    assert lambdas_while_training()[-1] > 1.0
