@@ -17,7 +17,7 @@ from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict
 from tqdm.auto import tqdm
 
-from gridrl.scenarios.dataset import DatasetConfig, grid_fingerprint, load_dataset, make_dataset
+from gridrl.scenarios.dataset import DATASET_VERSION, DatasetConfig, grid_fingerprint, load_dataset, make_dataset
 from gridrl.scenarios.problem import ControlProblem
 from gridrl.training.builders import (
     TRANSITION_KEYS,
@@ -60,29 +60,45 @@ LOG_FIELDS = (
 
 
 def eval_dataset(cfg: DictConfig, grid, problem: ControlProblem | None = None):
-    """The held-out snapshots: a saved dataset, or generated (with oracle labels) and cached.
-    With ``problem``, a split made for another grid layout is refused."""
+    """The held-out snapshots: a saved dataset (``dataset.path``), or generated with the run's settings
+    and cached (regenerated when the cached one was made by another dataset version, grid layout or
+    settings). With ``problem``, a split made for another grid layout is refused."""
+    fingerprint = grid_fingerprint(problem) if problem is not None else None
     if cfg.dataset.path:
         out = Path(cfg.dataset.path)
     else:
         out = Path(cfg.dataset.cache_dir) / f"{grid.name}_test{cfg.dataset.n_test}_s{cfg.dataset.seed}"
-        if not (out / "meta.json").is_file():
-            config = DatasetConfig(
-                n_snapshots=int(cfg.dataset.n_test) + 1,
-                test_size=int(cfg.dataset.n_test),
-                seed=int(cfg.dataset.seed),
-                oracle=bool(cfg.dataset.oracle),
-                n_workers=int(cfg.dataset.n_workers),
-                freq_tolerance_hz=float(cfg.env.freq_tolerance_hz),
-            )
+        config = DatasetConfig(
+            n_snapshots=int(cfg.dataset.n_test) + 1,
+            test_size=int(cfg.dataset.n_test),
+            seed=int(cfg.dataset.seed),
+            oracle=bool(cfg.dataset.oracle),
+            n_workers=int(cfg.dataset.n_workers),
+            freq_tolerance_hz=float(cfg.env.freq_tolerance_hz),
+        )
+        if not _cache_is_current(out, config, fingerprint):
             make_dataset(grid, config, out_dir=out, progress=False)
     _, test, meta = load_dataset(out)
-    if problem is not None and meta.get("fingerprint") != grid_fingerprint(problem):
+    if fingerprint is not None and meta.get("fingerprint") != fingerprint:
         raise CheckpointMismatchError(
-            f"dataset {out}: made for fingerprint {meta.get('fingerprint')}, "
-            f"grid {grid.name} has {grid_fingerprint(problem)}"
+            f"dataset {out}: made for fingerprint {meta.get('fingerprint')}, grid {grid.name} has {fingerprint}"
         )
     return test, meta
+
+
+def _cache_is_current(out: Path, config: DatasetConfig, fingerprint: str | None) -> bool:
+    meta_file = out / "meta.json"
+    if not meta_file.is_file():
+        return False
+    meta = json.loads(meta_file.read_text())
+    keys = ("n_snapshots", "test_size", "seed", "oracle", "freq_tolerance_hz")
+    made = {k: meta.get("config", {}).get(k) for k in keys}
+    wanted = {k: getattr(config, k) for k in made}
+    return (
+        meta.get("version") == DATASET_VERSION
+        and made == wanted
+        and (fingerprint is None or meta.get("fingerprint") == fingerprint)
+    )
 
 
 def initial_observations(env, n: int, seed: int) -> torch.Tensor:
