@@ -9,8 +9,10 @@ defaults:
   - optim: default
   - eval: default
   - _self_
+  - optional preset: ${grid}   # conf/preset/<grid>.yaml: networks, budget and test split suited to the grid
 
 seed: 8
+network_hidden: [128, 128]  # hidden layers of every network (algo=ssac); the grid presets widen them
 torch_threads: 1           # 2 threads thrash when the env and other work share the 2 cores
 progress: true
 time_budget_s: 0          # > 0: stop collecting after this many seconds (checked at evaluations)

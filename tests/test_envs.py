@@ -105,9 +105,12 @@ def test_paper_variant_ignores_imbalance_when_nothing_overflows(grid, problem):
     assert strict.item() < 0  # frequency is not recovered without action
 
 
-def test_benchmark_action_reproduces_dataset_benchmark(grid, problem, dataset):
+@pytest.mark.parametrize("action_mode", ["reserve_share", "benchmark_residual"])
+def test_benchmark_action_reproduces_dataset_benchmark(grid, problem, dataset, action_mode):
     _, test = dataset
-    base = FrequencyControlEnv(grid, dataset=test, batch_size=(32,), sequential=True, problem=problem)
+    base = FrequencyControlEnv(
+        grid, dataset=test, batch_size=(32,), sequential=True, problem=problem, action_mode=action_mode
+    )
     env = make_env(base)
     td = env.reset()
     td["action"] = base.benchmark_action()
@@ -154,3 +157,21 @@ def test_bad_actions_are_refused(grid, problem):
 def test_unknown_grid_lists_available():
     with pytest.raises(GridConfigError, match="ieee39"):
         FrequencyControlEnv("no_such_grid")
+
+
+def test_benchmark_residual_actions_cover_the_imbalance(grid, problem, dataset):
+    """In ``benchmark_residual`` mode any action is followed by the benchmark on what it left: the
+    frequency is recovered up to the change in losses (and reserves), unlike the same actions under eq. 18."""
+    _, test = dataset
+    action = torch.rand(32, grid.n_plant, generator=torch.Generator().manual_seed(0)) * 2 - 1
+    residual = {}
+    for mode in ("reserve_share", "benchmark_residual"):
+        base = FrequencyControlEnv(
+            grid, dataset=test, batch_size=(32,), sequential=True, problem=problem, action_mode=mode
+        )
+        td = base.reset()
+        td["action"] = action
+        residual[mode] = base.step(td)["next", "imbalance_mw"][:, 0].abs().numpy()
+    beta = problem.engine.beta_mw_per_hz
+    assert np.median(residual["reserve_share"]) > 100.0  # random eq. 18 actions leave hundreds of MW
+    assert np.all(residual["benchmark_residual"] / beta < problem.freq_tolerance_hz)

@@ -280,7 +280,7 @@ def test_cost_critic_td_target(version):
         expected = expected + (prediction["state_action_cost_value"].squeeze(-1) - target).pow(2).mean()
     torch.testing.assert_close(loss, expected)
     torch.testing.assert_close(
-        ssac(batch)["cost_limit_discounted"],
+        ssac(batch)["cost_budget"],
         torch.tensor((1 - 0.9**20) / (1 - 0.9) * 0.1),
     )
 
@@ -408,7 +408,7 @@ def test_summed_backward_moves_lambda_by_violation_only(cost_estimate):
     lambdas = [ssac.lagrange.item()]
     for _ in range(3):
         out = ssac(make_batch())
-        violation = out["cost_estimate"] - out["cost_limit_discounted"]
+        violation = out["cost_estimate"] - out["cost_budget"]
         assert violation > 0.5
         optim.zero_grad()
         summed_losses(out).backward()
@@ -426,7 +426,7 @@ def test_summed_backward_moves_lambda_by_violation_only(cost_estimate):
         ssac.record_episode_costs(torch.zeros(10))
     for _ in range(30):
         out = ssac(make_batch())
-        assert out["cost_estimate"] < out["cost_limit_discounted"]
+        assert out["cost_estimate"] < out["cost_budget"]
         assert out["lagrange"] >= 0
         optim.zero_grad()
         summed_losses(out).backward()
@@ -442,7 +442,7 @@ def test_summed_backward_moves_lambda_by_violation_only(cost_estimate):
 
 def test_gradient_lambda_tracks_episode_costs_exactly():
     ssac = make_loss(2, cost_estimate="episodes", lagrange_lr=0.01, episode_cost_window=4)
-    limit = discounted_cost_limit(0.1, 100, 0.99)
+    limit = 0.1 * 100  # undiscounted episode costs are held to T * c_bar
     optim = torch.optim.SGD(ssac.optimizer_param_groups(), lr=0.0)
     batch = make_batch()
 
@@ -469,7 +469,7 @@ def test_gradient_lambda_tracks_episode_costs_exactly():
 
 def test_pid_lambda_follows_episode_costs_and_only_in_training():
     ssac = make_loss(2, cost_estimate="episodes", lagrange_updater="pid", pid_kp=0.1, pid_ki=0.05, pid_kd=0.0)
-    limit = discounted_cost_limit(0.1, 100, 0.99)
+    limit = 0.1 * 100  # undiscounted episode costs are held to T * c_bar
     batch = make_batch()
     assert not list(ssac.lagrange_multiplier.parameters())
 
@@ -526,7 +526,7 @@ def test_lambda_follows_learnt_cost_critic(updater_kwargs):
     assert out["cost_estimate"] > limit + 0.2
     assert ssac.lagrange.item() > 0.2
     if updater_kwargs["lagrange_updater"] == "pid":  # lambda = max(0, J_c - C_bar) with these gains
-        violation = out["cost_estimate"] - out["cost_limit_discounted"]
+        violation = out["cost_estimate"] - out["cost_budget"]
         assert ssac.lagrange.item() == pytest.approx(violation.item(), rel=1e-5)
     out = train(0.0, 100)
     assert out["cost_estimate"] < limit - 0.2
@@ -582,7 +582,7 @@ def test_output_keys_and_reduction_none():
         "loss_lagrange",
         "lagrange",
         "cost_estimate",
-        "cost_limit_discounted",
+        "cost_budget",
     }
     assert set(out.keys()) == expected == set(ssac.out_keys)
     assert all(out[key].shape == () for key in expected)
@@ -591,7 +591,7 @@ def test_output_keys_and_reduction_none():
     out = per_sample(make_batch())
     for key in ("loss_actor", "loss_qvalue", "loss_cost_qvalue", "loss_lagrange"):
         assert out[key].shape == (BATCH,), key
-    assert float(out["cost_limit_discounted"]) == pytest.approx(discounted_cost_limit(0.1, 100, 0.99))
+    assert float(out["cost_budget"]) == pytest.approx(discounted_cost_limit(0.1, 100, 0.99))
 
 
 def test_optimizer_param_groups_cover_parameters_once():
@@ -632,7 +632,7 @@ def test_cost_limit_can_be_rescheduled():
     ssac.cost_limit = 0.3
     assert isinstance(ssac.cost_limit, torch.Tensor)
     torch.testing.assert_close(ssac.cost_limit_discounted, 3 * before)
-    torch.testing.assert_close(ssac(make_batch())["cost_limit_discounted"], 3 * before)
+    torch.testing.assert_close(ssac(make_batch())["cost_budget"], 3 * before)
 
 
 def test_set_keys_none_restores_the_defaults():
@@ -684,3 +684,39 @@ def test_plain_sac_never_moves_lambda_whatever_the_updater(updater):
     assert set(lambdas_while_training()) == {0.0}
     algo.safe = True  # the same settings with the constraint on do move it
     assert lambdas_while_training()[-1] > 1.0
+
+
+def test_projected_lambda_follows_eq16_and_unwinds_within_bounded_updates():
+    """Eq. 16 as a projected step on synthetic one-step episode costs: lambda rises under sustained
+    violation by sigma x violation per update, never goes negative, and returns to 0 within
+    ceil(lambda / (sigma c_bar)) updates once the observed cost is 0."""
+    sigma, c_bar = 0.5, 0.02
+    ssac = make_loss(
+        2,
+        cost_estimate="episodes",
+        lagrange_updater="projected",
+        lagrange_lr=sigma,
+        cost_limit=c_bar,
+        cost_horizon=1,
+        episode_cost_window=64,
+    )
+    batch = make_batch()
+    assert not list(ssac.lagrange_multiplier.parameters())
+    generator = torch.Generator().manual_seed(0)
+    lambdas = []
+    for _ in range(50):  # 10 % of the one-step episodes overflow once
+        ssac.record_episode_costs((torch.rand(64, generator=generator) < 0.1).float())
+        out = ssac(batch)
+        assert out["loss_lagrange"].item() == 0.0
+        lambdas.append(ssac.lagrange.item())
+        torch.testing.assert_close(out["lagrange"] + sigma * (out["cost_estimate"] - c_bar), ssac.lagrange)
+    assert lambdas[-1] > 1.0 and all(b >= a for a, b in zip(lambdas[:10], lambdas[1:11]))
+    peak = lambdas[-1]
+    bound = math.ceil(peak / (sigma * c_bar))
+    ssac.record_episode_costs(torch.zeros(64))
+    unwind = []
+    for _ in range(bound + 5):
+        ssac(batch)
+        unwind.append(ssac.lagrange.item())
+    assert min(unwind) >= 0.0
+    assert unwind[bound - 1] == 0.0 and unwind[bound - 2] > 0.0  # N = ceil(peak / (sigma c_bar)), not sooner

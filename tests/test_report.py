@@ -35,7 +35,7 @@ def test_report_for_two_seeds_and_plain_sac(tmp_path):
     bench, oracle, ensemble = data["baselines"]
     assert bench["success_rate"] < 0.2 and oracle["success_rate"] > 0.9  # the premise on ieee39
     assert ensemble["label"].startswith("validated ensemble of 2")
-    assert ensemble["overflow_where_oracle_feasible"] == 0
+    assert ensemble["overflow_where_reference_feasible"] == 0 and data["reference"] == "oracle"
     assert ensemble["success_rate"] >= oracle["success_rate"]
     assert sum(ensemble["decisions_by_source"].values()) == 30
     md = (out / "report.md").read_text()

@@ -1,5 +1,6 @@
 batch_size: 16            # envs stepped together in one threaded power-flow call
 max_steps: 1              # the paper's one-shot decision
+action_mode: reserve_share  # reserve_share (eq. 18) | benchmark_residual (eq. 18, then the benchmark covers the rest)
 freq_tolerance_hz: 0.02
 reward:                   # eq. 19-22
   e1: 1.0

@@ -16,7 +16,7 @@ import torch
 # check_layout and its error come through gridrl.deploy.policy, so that where they live is decided in one place
 from gridrl.deploy.policy import CheckpointMismatchError, DeterministicPolicy, check_layout, load_policy
 from gridrl.envs import apply_redispatch, observation_size, observation_vector
-from gridrl.envs.frequency_env import production_cost_per_h
+from gridrl.envs.frequency_env import ACTION_MODES, production_cost_per_h
 from gridrl.grid import Grid
 from gridrl.powerflow import PowerFlowInputs, PowerFlowResult
 from gridrl.scenarios.dataset import grid_fingerprint
@@ -236,6 +236,13 @@ class EnsembleDecider:
         self.oracle = oracle if oracle is not None or fallback != "oracle" else RedispatchOracle(problem)
         self.n_actions = self.grid.n_plant + len(self.grid.controllable_loads)
         self._check_policies()
+        # how each agent's action maps to setpoints (its training env's action_mode; eq. 18 by default)
+        self._action_modes = np.array(
+            [(getattr(p, "meta", None) or {}).get("action_mode", "reserve_share") for p in self.policies]
+        )
+        unknown = sorted(set(self._action_modes) - set(ACTION_MODES))
+        if unknown:
+            raise CheckpointMismatchError(f"agents with unknown action_mode {unknown}; known: {list(ACTION_MODES)}")
 
     def _check_policies(self) -> None:
         """Refuse, at construction, a policy made for another grid or layout (``CheckpointMismatchError``)."""
@@ -349,6 +356,8 @@ class EnsembleDecider:
                 np.repeat(snap.gen_setpoint_mw[None], m, axis=0),
                 np.repeat(snap.load_p_mw[None], m, axis=0),
                 np.zeros((m, self.grid.n_load)),
+                imbalance_mw=np.repeat(post.primary_response_mw, m),
+                mode=self._action_modes[valid],
             )
             res = self.problem.solve(snap.inputs(setpoints, shed))
             ok, count = self._feasible(res, setpoints)

@@ -95,13 +95,28 @@ def observation_vector(
     )
 
 
+ACTION_MODES = ("reserve_share", "benchmark_residual")
+
+
 def apply_redispatch(
-    problem: ControlProblem, action: np.ndarray, setpoint_mw: np.ndarray, load_p_mw: np.ndarray, shed_mw: np.ndarray
+    problem: ControlProblem,
+    action: np.ndarray,
+    setpoint_mw: np.ndarray,
+    load_p_mw: np.ndarray,
+    shed_mw: np.ndarray,
+    imbalance_mw: np.ndarray | None = None,
+    mode: str | np.ndarray = "reserve_share",
 ) -> tuple[np.ndarray, np.ndarray]:
     """Eq. 18: new (B, n_gen) setpoints and (B, n_load) shed MW after a (B, n_actions) action in [-1, 1].
 
     Plant k moves each of its units by a_k times the unit's up- (a_k > 0) or down-reserve (a_k < 0);
     controllable load j sheds max(a_j, 0) times its sheddable share of demand (shedding never undone).
+
+    mode (one, or one per row): ``"reserve_share"`` is eq. 18 as printed. ``"benchmark_residual"``
+    then lets the proportional benchmark cover what the moves left of ``imbalance_mw`` ((B,), the
+    imbalance taken up by primary response before the action): every unit covers the residual in
+    proportion to its remaining reserve, so a zero action is the benchmark itself and any action
+    covers the lost power up to the change in losses it causes.
     """
     g = problem.grid
     plant_of_gen = g.plant_of_gen
@@ -114,6 +129,13 @@ def apply_redispatch(
         shed_share = np.clip(action[:, g.n_plant :], 0.0, 1.0)
         target = shed_share * g.max_shed_fraction * np.clip(load_p_mw[:, loads], 0.0, None)
         shed[:, loads] = np.maximum(shed[:, loads], target)
+    residual = np.broadcast_to(np.asarray(mode) == "benchmark_residual", setpoint.shape[:1])
+    if residual.any():
+        if imbalance_mw is None:
+            raise ValueError("apply_redispatch: mode 'benchmark_residual' needs imbalance_mw")
+        moved = (setpoint - setpoint_mw).sum(axis=1) + (shed - shed_mw).sum(axis=1)
+        covered = problem.benchmark_setpoints(setpoint, np.asarray(imbalance_mw, dtype=np.float64) - moved)
+        setpoint = np.where(residual[:, None], covered, setpoint)
     return setpoint, shed
 
 
@@ -129,6 +151,8 @@ class FrequencyControlEnv(EnvBase):
         freq_tolerance_hz: |delta f| counted as recovered.
         sequential: draw dataset snapshots in order (for evaluation) instead of at random.
         n_threads: power-flow threads.
+        action_mode: ``"reserve_share"`` (eq. 18) or ``"benchmark_residual"`` (eq. 18, then the
+            proportional benchmark covers what is left of the imbalance); see ``apply_redispatch``.
     """
 
     def __init__(
@@ -143,8 +167,12 @@ class FrequencyControlEnv(EnvBase):
         seed: int | None = None,
         problem: ControlProblem | None = None,
         device: Any = "cpu",
+        action_mode: str = "reserve_share",
     ):
         super().__init__(batch_size=torch.Size(batch_size), device=device)
+        if action_mode not in ACTION_MODES:
+            raise ValueError(f"action_mode must be one of {list(ACTION_MODES)}, got {action_mode!r}")
+        self.action_mode = action_mode
         self.grid = load_grid(grid) if not isinstance(grid, Grid) else grid
         if not self.grid.hvdc:
             raise GridConfigError(
@@ -349,7 +377,13 @@ class FrequencyControlEnv(EnvBase):
         """Move setpoints (and shed load) of ``rows`` by a (len(rows), n_actions) action in [-1, 1]."""
         rows = slice(None) if rows is None else rows
         self._setpoint[rows], self._shed[rows] = apply_redispatch(
-            self.problem, action, self._setpoint[rows], self._load_p[rows], self._shed[rows]
+            self.problem,
+            action,
+            self._setpoint[rows],
+            self._load_p[rows],
+            self._shed[rows],
+            imbalance_mw=self._last["imbalance_mw"][rows, 0],
+            mode=self.action_mode,
         )
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -393,8 +427,11 @@ class FrequencyControlEnv(EnvBase):
     def benchmark_action(self) -> torch.Tensor:
         """The action that reproduces the proportional benchmark on the current snapshots.
 
-        Every plant moves the same share of its reserve in the needed direction: imbalance / total reserve.
+        Every plant moves the same share of its reserve in the needed direction: imbalance / total
+        reserve (``"benchmark_residual"``: the zero action).
         """
+        if self.action_mode == "benchmark_residual":
+            return torch.zeros(self.batch_size + (self.n_actions,))
         imbalance = self._last["imbalance_mw"][:, 0]
         reserve = np.where(
             imbalance >= 0,

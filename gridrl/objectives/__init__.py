@@ -5,6 +5,7 @@ from gridrl.objectives.lagrange import (
     GradientLagrangeMultiplier,
     LagrangeMultiplier,
     PIDLagrangeMultiplier,
+    ProjectedLagrangeMultiplier,
 )
 from gridrl.objectives.sac_lagrangian import SACLagrangianLoss, discounted_cost_limit
 
@@ -13,6 +14,7 @@ __all__ = [
     "GradientLagrangeMultiplier",
     "LagrangeMultiplier",
     "PIDLagrangeMultiplier",
+    "ProjectedLagrangeMultiplier",
     "SACLagrangianLoss",
     "discounted_cost_limit",
 ]

@@ -31,6 +31,7 @@ __all__ = [
     "GradientLagrangeMultiplier",
     "PIDLagrangeMultiplier",
     "FixedLagrangeMultiplier",
+    "ProjectedLagrangeMultiplier",
 ]
 
 
@@ -247,3 +248,45 @@ class FixedLagrangeMultiplier(LagrangeMultiplier):
 
     def loss(self, violation: Tensor) -> Tensor:
         return torch.zeros((), dtype=self.fixed_value.dtype, device=self.fixed_value.device)
+
+
+class ProjectedLagrangeMultiplier(LagrangeMultiplier):
+    r"""Eq. 16 as a plain projected step with its own rate :math:`\sigma`:
+    :math:`\lambda \leftarrow \mathrm{clamp}(\lambda + \sigma (J_c - \bar C), 0, \lambda_{max})`.
+
+    The step is proportional to the violation (unlike an Adam-stepped parameter, whose step is about
+    its learning rate whatever the violation's size), so ``lambda`` rises fast under a large
+    violation and, once the policy is safe (:math:`J_c = 0`), falls by :math:`\sigma \bar C` per
+    update: back to 0 within :math:`\lceil \lambda / (\sigma \bar C) \rceil` updates, at most
+    :math:`\lceil \lambda_{max} / (\sigma \bar C) \rceil`. Not learnt by gradient: :meth:`loss` is a
+    constant zero and :meth:`step` applies the update once per training forward pass.
+
+    Args:
+        lr (float): the step size :math:`\sigma` (per unit of violation).
+        init (float, optional): initial ``lambda``. Defaults to ``0.0``.
+        max_value (float, optional): upper bound on ``lambda``. Defaults to ``None``.
+    """
+
+    def __init__(self, lr: float, init: float = 0.0, max_value: float | None = None) -> None:
+        super().__init__(max_value=max_value)
+        _check_non_negative("lr", lr)
+        _check_non_negative("init", init)
+        if max_value is not None and init > max_value:
+            raise ValueError(f"init={init} exceeds max_value={max_value}.")
+        self.lr = float(lr)
+        self.register_buffer("multiplier", torch.tensor(float(init)))
+
+    @property
+    def value(self) -> Tensor:
+        return self.multiplier.clone()
+
+    def loss(self, violation: Tensor) -> Tensor:
+        return torch.zeros((), dtype=self.multiplier.dtype, device=self.multiplier.device)
+
+    @torch.no_grad()
+    def step(self, violation: Tensor) -> None:
+        error = violation.detach().to(self.multiplier).reshape(())
+        self.multiplier.copy_((self.multiplier + self.lr * error).clamp(min=0.0, max=self.max_value))
+
+    def extra_repr(self) -> str:
+        return f"lr={self.lr}, " + super().extra_repr()

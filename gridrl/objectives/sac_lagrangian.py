@@ -19,12 +19,13 @@ from gridrl.objectives.lagrange import (
     GradientLagrangeMultiplier,
     LagrangeMultiplier,
     PIDLagrangeMultiplier,
+    ProjectedLagrangeMultiplier,
 )
 
 __all__ = ["COST_ESTIMATES", "LAGRANGE_UPDATERS", "SACLagrangianLoss", "discounted_cost_limit"]
 
 COST_ESTIMATES = ("critic", "episodes")
-LAGRANGE_UPDATERS = ("gradient", "pid", "fixed")
+LAGRANGE_UPDATERS = ("projected", "gradient", "pid", "fixed")
 
 
 def discounted_cost_limit(cost_limit: float, horizon: int, gamma: float) -> float:
@@ -75,9 +76,11 @@ class SACLagrangianLoss(SACLoss):
       entry into one backward pass is correct.
 
     :math:`J_c` is estimated (``cost_estimate``) either as the batch mean of
-    :math:`\max_j Q_c^j(s, \tilde a)` (``"critic"``) or as the mean discounted cost
+    :math:`\max_j Q_c^j(s, \tilde a)` (``"critic"``, held to :math:`\bar C`) or as the mean cost
     of the last ``episode_cost_window`` finished episodes passed to
-    :meth:`record_episode_costs` (``"episodes"``, OmniSafe style). Until an episode
+    :meth:`record_episode_costs` (``"episodes"``, OmniSafe style, held to :math:`T \bar c`). With
+    one-step episodes the second is the observed constraint value itself, unbiased; the critic's
+    twin maximum reads above zero for a zero-cost policy and biases ``lambda`` upwards. Until an episode
     has been recorded, the ``"episodes"`` estimate is ``nan`` and the multiplier is
     left unchanged (zero violation).
 
@@ -89,7 +92,7 @@ class SACLagrangianLoss(SACLoss):
         optim.step(); optim.zero_grad()       # optim over loss.parameters()
         target_updater.step()                 # SoftUpdate(loss, tau=...)
         # and, with cost_estimate="episodes", whenever episodes finish:
-        loss.record_episode_costs(discounted_episode_costs)
+        loss.record_episode_costs(episode_costs)
 
     - The gradient multiplier is a parameter of the loss: the optimiser step on
       ``loss_lagrange`` *is* its update (eq. 16). Use
@@ -164,7 +167,7 @@ class SACLagrangianLoss(SACLoss):
     - ``loss_lagrange``: multiplier update term (see above);
     - ``lagrange``: :math:`\lambda` used in this pass (detached);
     - ``cost_estimate``: :math:`J_c` (detached; ``nan`` when unavailable);
-    - ``cost_limit_discounted``: :math:`\bar C`.
+    - ``cost_budget``: what the estimate is held to (:attr:`cost_budget`).
 
     With ``reduction="none"`` the ``loss_*`` entries have shape ``B``
     (``loss_lagrange`` is broadcast) and the scalar entries follow SACLoss's
@@ -288,8 +291,12 @@ class SACLagrangianLoss(SACLoss):
             return PIDLagrangeMultiplier(kp=kp, ki=ki, kd=kd, init=init, max_value=max_value)
         if updater == "fixed":
             return FixedLagrangeMultiplier(init)
+        if updater == "projected":
+            if lr is None:
+                raise ValueError("lagrange_updater='projected' needs lagrange_lr (the step size sigma of eq. 16).")
+            return ProjectedLagrangeMultiplier(lr=lr, init=init, max_value=max_value)
         raise ValueError(
-            f"lagrange_updater must be 'gradient', 'pid', 'fixed' or a LagrangeMultiplier, got {updater!r}."
+            f"lagrange_updater must be one of {LAGRANGE_UPDATERS} or a LagrangeMultiplier, got {updater!r}."
         )
 
     def _copy_qvalue_network(self, qvalue_network) -> TensorDictModule:
@@ -340,7 +347,7 @@ class SACLagrangianLoss(SACLoss):
                 "loss_lagrange",
                 "lagrange",
                 "cost_estimate",
-                "cost_limit_discounted",
+                "cost_budget",
             ]
         return self._out_keys
 
@@ -389,13 +396,16 @@ class SACLagrangianLoss(SACLoss):
 
     @torch.no_grad()
     def record_episode_costs(self, costs: Tensor) -> None:
-        """Record the discounted costs :math:`\\sum_t \\gamma^t c_t` of finished episodes.
+        """Record the (undiscounted) costs :math:`\\sum_t c_t` of finished episodes, as TorchRL's
+        ``RewardSum`` gives them under ``episode_cost``.
 
-        Used by ``cost_estimate="episodes"``, which averages the last
-        ``episode_cost_window`` recorded values.
+        Used by ``cost_estimate="episodes"``, which averages the last ``episode_cost_window``
+        recorded values and compares them with the undiscounted budget :math:`T \\bar c`
+        (:attr:`cost_budget`). With one-step episodes (the paper's setting) that mean is an unbiased
+        estimate of :math:`J_c` under the collecting policy.
 
         Args:
-            costs (Tensor): one discounted cost per finished episode, any shape.
+            costs (Tensor): one cost per finished episode, any shape.
         """
         costs = torch.as_tensor(costs).detach().reshape(-1).to(self._episode_costs)
         if costs.numel() == 0:
@@ -504,6 +514,14 @@ class SACLagrangianLoss(SACLoss):
         loss = self._reduce_loss(loss, tensordict=tensordict, weights=weights)
         return loss, {"td_error": (prediction - target).abs().detach().max(0)[0]}
 
+    @property
+    def cost_budget(self) -> Tensor:
+        r"""What the cost estimate is compared with: :math:`\bar C` (discounted, for the critic's
+        :math:`Q_c`) or :math:`T \bar c` (for the undiscounted episode costs of ``"episodes"``)."""
+        if self.cost_estimate == "critic":
+            return self.cost_limit_discounted
+        return self.cost_limit * self.cost_horizon
+
     def _estimate_cost(self, tensordict: TensorDictBase, cost_qvalue: Tensor) -> Tensor:
         if self.cost_estimate == "critic":
             return self._reduce_loss(cost_qvalue, tensordict=tensordict, reduction="mean")
@@ -536,7 +554,7 @@ class SACLagrangianLoss(SACLoss):
             )
 
         cost_estimate = self._estimate_cost(tensordict, metadata_actor["cost_qvalue"]).detach()
-        cost_limit = self.cost_limit_discounted
+        cost_limit = self.cost_budget
         has_estimate = not bool(torch.isnan(cost_estimate))
         violation = cost_estimate - cost_limit if has_estimate else torch.zeros_like(cost_limit)
         loss_lagrange = self.lagrange_multiplier.loss(violation)
@@ -556,7 +574,7 @@ class SACLagrangianLoss(SACLoss):
             "entropy": -metadata_actor["log_prob"].mean(),
             "lagrange": lagrange,
             "cost_estimate": cost_estimate,
-            "cost_limit_discounted": cost_limit,
+            "cost_budget": cost_limit,
         }
         if self.reduction == "none":
             out["loss_lagrange"] = loss_lagrange.expand(loss_actor.shape)

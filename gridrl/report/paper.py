@@ -33,7 +33,8 @@ AGENT_FIELDS = (
     "success_rate",
     "mean_decision_ms",
     "mean_loss_diff_pct",
-    "oracle_gap_share",
+    "optimum_share",
+    "oracle_share",
     "mean_return",
     "train_cost_cumulative",
     "train_frames",
@@ -77,12 +78,35 @@ class _PlainActor(torch.nn.Module):
         return td
 
 
-def _gap_share(agent_loss: np.ndarray, bench_loss: np.ndarray, oracle_loss: np.ndarray, mask: np.ndarray) -> float:
-    """Agent's loss reduction against the benchmark as a share of the oracle's, over ``mask``."""
+def _reduction_share(loss: np.ndarray, bench_loss: np.ndarray, ref_loss: np.ndarray, mask: np.ndarray) -> float:
+    """Loss reduction against the benchmark as a share of the reference's (the optimum or the
+    oracle), summed over ``mask`` (snapshots where both are feasible)."""
     if not mask.any():
         return float("nan")
-    oracle_gain = (bench_loss - oracle_loss)[mask].sum()
-    return float((bench_loss - agent_loss)[mask].sum() / oracle_gain) if oracle_gain > 0 else float("nan")
+    ref_gain = (bench_loss - ref_loss)[mask].sum()
+    return float((bench_loss - loss)[mask].sum() / ref_gain) if ref_gain > 0 else float("nan")
+
+
+class _References:
+    """The test split's reference labels: the oracle's, and the AC-OPF optimum's when stored."""
+
+    def __init__(self, test):
+        self.bench_loss = test["benchmark", "loss_mw"].numpy()
+        self.oracle_ok = test["oracle", "feasible"].numpy()
+        self.oracle_loss = test["oracle", "loss_mw"].numpy()
+        self.has_optimum = "optimum" in test.keys()
+        self.optimum_ok = test["optimum", "feasible"].numpy() if self.has_optimum else None
+        self.optimum_loss = test["optimum", "loss_mw"].numpy() if self.has_optimum else None
+
+    def shares(self, loss: np.ndarray, solved: np.ndarray) -> dict:
+        """``optimum_share`` and ``oracle_share`` of a decision maker's per-snapshot losses."""
+        out = {"oracle_share": _reduction_share(loss, self.bench_loss, self.oracle_loss, solved & self.oracle_ok)}
+        if self.has_optimum:
+            out["optimum_share"] = _reduction_share(loss, self.bench_loss, self.optimum_loss, solved & self.optimum_ok)
+        return out
+
+    def loss_diff_pct(self, loss: np.ndarray, ok: np.ndarray) -> np.ndarray:
+        return np.where(ok, 100.0 * (self.bench_loss - loss) / self.bench_loss, np.nan)
 
 
 def _training_curves(runs: list[dict]) -> dict[str, dict]:
@@ -130,7 +154,9 @@ def _write_training_log(path: Path, agents: list[dict]) -> None:
                         writer.writerow({**row, "algo": agent["algo"], "seed": agent["seed"]})
 
 
-def _figures(out_dir: Path, agents: list[dict], curves: dict, per: dict, oracle_diff: np.ndarray) -> list[str]:
+def _figures(
+    out_dir: Path, agents: list[dict], curves: dict, per: dict, oracle_diff: np.ndarray, optimum_diff: np.ndarray | None
+) -> list[str]:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -168,12 +194,15 @@ def _figures(out_dir: Path, agents: list[dict], curves: dict, per: dict, oracle_
     fig, ax = plt.subplots(figsize=(6, 3.5))
     series = {a["label"]: per[a["label"]]["loss_diff_pct"] for a in agents}
     series["oracle"] = oracle_diff
+    if optimum_diff is not None:
+        series["AC-OPF optimum"] = optimum_diff
     lo = min(np.nanmin(v) for v in series.values())
     hi = max(np.nanmax(v) for v in series.values())
     bins = np.linspace(lo, hi, 40)
     colors = plt.cm.tab20(np.linspace(0, 1, max(len(series) - 1, 1)))
+    reference_style = {"oracle": {"color": "k", "lw": 2.0}, "AC-OPF optimum": {"color": "k", "lw": 2.0, "ls": "--"}}
     for i, (label, values) in enumerate(series.items()):
-        style = {"color": "k", "lw": 2.0} if label == "oracle" else {"color": colors[i]}
+        style = reference_style.get(label, {"color": colors[i % len(colors)]})
         ax.hist(values[np.isfinite(values)], bins=bins, histtype="step", label=label, **style)
     ax.set_xlabel("loss difference vs benchmark, eq. 23 (%)"), ax.set_ylabel("test snapshots")
     ax.set_title("Fig. 6: difference in system loss"), ax.legend(fontsize=7)
@@ -213,10 +242,7 @@ def make_report(
         )
     n = test.batch_size[0] if max_snapshots is None else min(int(max_snapshots), test.batch_size[0])
     test = test[:n]
-    bench_loss = test["benchmark", "loss_mw"].numpy()
-    oracle_ok = test["oracle", "feasible"].numpy()
-    oracle_loss = test["oracle", "loss_mw"].numpy()
-    oracle_diff = np.where(oracle_ok, 100.0 * (bench_loss - oracle_loss) / bench_loss, np.nan)
+    ref = _References(test)
 
     agents, per, policies = [], {}, []
     for run, (path, state) in zip(runs, files):
@@ -224,16 +250,17 @@ def make_report(
         result_path = run / "result.json"
         trained = json.loads(result_path.read_text()) if result_path.is_file() else {}
         label = f"{meta['algo']} seed {meta['seed']}"
-        ev = evaluate_policy(_PlainActor(policy), grid, problem, test, cfg.env)
+        env_cfg = OmegaConf.create(state["config"]).env  # the run's own action mode and reward
+        ev = evaluate_policy(_PlainActor(policy), grid, problem, test, env_cfg)
         snap = ev.pop("per_snapshot")
         per[label] = snap
         timing = policy_decision_ms(policy, int(meta["obs_size"]))
-        both = snap["solved"] & oracle_ok
         agents.append(
             {
                 "label": label,
                 "algo": meta["algo"],
                 "seed": int(meta["seed"]),
+                "action_mode": meta.get("action_mode", "reserve_share"),
                 "path": str(run),
                 "total_cases": ev["total_cases"],
                 "unsolved_frequency": ev["unsolved_frequency"],
@@ -243,7 +270,7 @@ def make_report(
                 "p99_decision_ms": timing["p99"],
                 "mean_loss_diff_pct": ev["mean_loss_diff_pct"],
                 "mean_return": ev["mean_return"],
-                "oracle_gap_share": _gap_share(snap["loss_mw"], bench_loss, oracle_loss, both),
+                **ref.shares(snap["loss_mw"], snap["solved"]),
                 "train_cost_cumulative": trained.get("train_cost_cumulative"),
                 "train_frames": trained.get("train_frames"),
                 "train_seconds": trained.get("train_seconds"),
@@ -254,6 +281,7 @@ def make_report(
 
     bench_counts = test["benchmark", "overflow_count"].numpy()
     bench_freq_ok = np.abs(test["benchmark", "freq_dev_hz"].numpy()) <= problem.freq_tolerance_hz
+    oracle_diff = ref.loss_diff_pct(ref.oracle_loss, ref.oracle_ok)
     baselines = [
         {
             "label": "benchmark (proportional to reserves)",
@@ -262,6 +290,7 @@ def make_report(
             "unsolved_flows": int((bench_counts > 0).sum()),
             "success_rate": float((bench_freq_ok & (bench_counts == 0)).mean()),
             "mean_loss_diff_pct": 0.0,
+            **ref.shares(ref.bench_loss, bench_freq_ok & (bench_counts == 0)),
         },
         {
             "label": "oracle (LP + AC re-dispatch)",
@@ -270,24 +299,39 @@ def make_report(
                 (np.abs(test["oracle", "freq_dev_hz"].numpy()) > problem.freq_tolerance_hz).sum()
             ),
             "unsolved_flows": int((test["oracle", "overflow_count"].numpy() > 0).sum()),
-            "success_rate": float(oracle_ok.mean()),
+            "success_rate": float(ref.oracle_ok.mean()),
             "mean_decision_ms": float(test["oracle", "solve_ms"].numpy().mean()),
             "mean_loss_diff_pct": float(np.nanmean(oracle_diff)),
-            "oracle_gap_share": 1.0,
+            **ref.shares(ref.oracle_loss, ref.oracle_ok),
         },
     ]
+    optimum_diff = None
+    if ref.has_optimum:
+        optimum_diff = ref.loss_diff_pct(ref.optimum_loss, ref.optimum_ok)
+        baselines.append(
+            {
+                "label": "AC-OPF optimum (IPOPT, reference)",
+                "total_cases": n,
+                "unsolved_frequency": None,
+                "unsolved_flows": None,
+                "success_rate": float(ref.optimum_ok.mean()),
+                "mean_decision_ms": float(test["optimum", "solve_ms"].numpy().mean()),
+                "mean_loss_diff_pct": float(np.nanmean(optimum_diff)),
+                **ref.shares(ref.optimum_loss, ref.optimum_ok),
+            }
+        )
     counts = {"Benchmark": bench_counts}
     counts.update({a["label"]: per[a["label"]]["overflow_count"] for a in agents})
     counts["Oracle"] = test["oracle", "overflow_count"].numpy()
 
     ensemble_row = None
     if ensemble and policies:
-        ensemble_row = _ensemble(problem, policies, test, bench_loss, oracle_loss, oracle_ok)
+        ensemble_row = _ensemble(problem, policies, test, ref)
         counts["Validated ensemble"] = ensemble_row.pop("overflow_counts")
         baselines.append(ensemble_row)
 
     curves = _training_curves(agents)
-    figures = _figures(out_dir, agents, curves, per, oracle_diff)
+    figures = _figures(out_dir, agents, curves, per, oracle_diff, optimum_diff)
     _write_training_log(out_dir / "training_curves.csv", agents)
     for agent in agents:
         agent["path"] = (
@@ -301,6 +345,7 @@ def make_report(
         "freq_tolerance_hz": problem.freq_tolerance_hz,
         "hardware": hardware(),
         "command": command,
+        "reference": "AC-OPF optimum" if ref.has_optimum else "oracle",
         "agents": agents,
         "baselines": baselines,
         "figures": figures,
@@ -314,7 +359,7 @@ def make_report(
     return report
 
 
-def _ensemble(problem, policies, test, bench_loss, oracle_loss, oracle_ok) -> dict:
+def _ensemble(problem, policies, test, ref: _References) -> dict:
     decider = EnsembleDecider(problem, policies, fallback="oracle")
     n = test.batch_size[0]
     solved, counts, freq_ok, loss, totals, sources = [], [], [], [], [], {}
@@ -328,7 +373,8 @@ def _ensemble(problem, policies, test, bench_loss, oracle_loss, oracle_ok) -> di
         sources[kind] = sources.get(kind, 0) + 1
         totals.append(d.timings_ms["total"])
     solved, counts, loss, freq_ok = map(np.asarray, (solved, counts, loss, freq_ok))
-    unsafe = int(((counts > 0) & oracle_ok).sum())
+    feasible_ref = ref.optimum_ok if ref.has_optimum else ref.oracle_ok
+    unsafe = int(((counts > 0) & feasible_ref).sum())
     return {
         "label": f"validated ensemble of {len(policies)} (oracle fallback)",
         "total_cases": n,
@@ -337,10 +383,10 @@ def _ensemble(problem, policies, test, bench_loss, oracle_loss, oracle_ok) -> di
         "success_rate": float(solved.mean()),
         "mean_decision_ms": float(np.mean(totals)),
         "p99_decision_ms": float(np.percentile(totals, 99)),
-        "mean_loss_diff_pct": float(np.mean(100.0 * (bench_loss - loss) / bench_loss)),
-        "oracle_gap_share": _gap_share(loss, bench_loss, oracle_loss, solved & oracle_ok),
+        "mean_loss_diff_pct": float(np.mean(100.0 * (ref.bench_loss - loss) / ref.bench_loss)),
+        **ref.shares(loss, solved),
         "decisions_by_source": sources,
-        "overflow_where_oracle_feasible": unsafe,
+        "overflow_where_reference_feasible": unsafe,
         "overflow_counts": counts,
     }
 
@@ -352,19 +398,22 @@ def _fmt(value, pct: bool = False, digits: int = 3) -> str:
 
 
 def table_ii(rows: list[dict]) -> str:
-    """The paper's Table II (plus eq. 23 and the oracle share) in markdown, one line per row dict
-    (``label`` or ``algo`` + ``seed``, the counts of ``evaluate_policy``)."""
+    """The paper's Table II (plus eq. 23 and the share of the reference's loss reduction) in markdown,
+    one line per row dict (``label`` or ``algo`` + ``seed``, the counts of ``evaluate_policy``). The
+    reference is the AC-OPF optimum where any row has ``optimum_share``, else the oracle."""
+    key = "optimum_share" if any(r.get("optimum_share") is not None for r in rows) else "oracle_share"
+    share = "Share of optimum's loss reduction" if key == "optimum_share" else "Share of oracle's loss reduction"
     lines = [
         "| Agent | Total cases | Unsolved w.r.t. freq. | Unsolved w.r.t. flows | Success rate (%) | "
-        "Avg. decision time (ms) | Loss diff. eq. 23 (%) | Share of oracle's loss gain |",
+        f"Avg. decision time (ms) | Loss diff. eq. 23 (%) | {share} |",
         "|---|---|---|---|---|---|---|---|",
     ]
     for row in rows:
         label = row.get("label") or f"{row['algo']} seed {row['seed']}"
         lines.append(
-            f"| {label} | {row['total_cases']} | {row['unsolved_frequency']} | {row['unsolved_flows']} | "
-            f"{_fmt(row['success_rate'], pct=True)} | {_fmt(row.get('mean_decision_ms'))} | "
-            f"{_fmt(row.get('mean_loss_diff_pct'))} | {_fmt(row.get('oracle_gap_share'))} |"
+            f"| {label} | {row['total_cases']} | {_fmt(row.get('unsolved_frequency'))} | "
+            f"{_fmt(row.get('unsolved_flows'))} | {_fmt(row['success_rate'], pct=True)} | "
+            f"{_fmt(row.get('mean_decision_ms'))} | {_fmt(row.get('mean_loss_diff_pct'))} | {_fmt(row.get(key))} |"
         )
     return "\n".join(lines)
 
@@ -387,7 +436,8 @@ def _markdown(report: dict, counts: dict) -> str:
         lines += [
             "",
             f"Validated ensemble: decisions by source {e['decisions_by_source']}; executed actions leaving an "
-            f"overflow on a snapshot the oracle solves: {e['overflow_where_oracle_feasible']}.",
+            f"overflow on a snapshot the reference ({report['reference']}) solves: "
+            f"{e['overflow_where_reference_feasible']}.",
         ]
     lines += ["", "## Table III: snapshots by number of overflows", "", overflow_table(counts), ""]
     train = [a for a in report["agents"] if a.get("train_cost_cumulative") is not None]

@@ -166,6 +166,8 @@ def make_loss(
         lagrange_updater=algo.lagrange_updater if algo.safe else "fixed",  # plain SAC: lambda stays 0
         lagrange_lr=float(algo.lagrange_lr) if algo.lagrange_lr is not None else None,
         cost_estimate=algo.cost_estimate,
+        episode_cost_window=int(algo.get("episode_cost_window", 10)),
+        lagrange_max=float(algo.lagrange_max) if algo.get("lagrange_max") is not None else None,
         delay_actor=False,
         delay_qvalue=True,
     )
@@ -183,6 +185,7 @@ def make_train_env(grid, problem, env_cfg, dataset=None, seed: int = 0):
         freq_tolerance_hz=float(env_cfg.freq_tolerance_hz),
         seed=seed,
         problem=problem,
+        action_mode=env_cfg.action_mode,
     )
     return make_env(base, reward=dict(env_cfg.reward))
 

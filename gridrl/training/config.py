@@ -8,6 +8,7 @@ from pathlib import Path
 
 from omegaconf import DictConfig, OmegaConf
 
+from gridrl.envs.frequency_env import ACTION_MODES
 from gridrl.envs.transforms import C_SYS_KEYS, REWARD_VARIANTS
 from gridrl.errors import InputError
 from gridrl.grid import Grid, build_grid
@@ -109,6 +110,8 @@ def validate_config(cfg: DictConfig) -> None:
     check_number(cfg, "algo.policy_average_decay", low=0, high=1, open_high=True)
     check_number(cfg, "algo.cost_limit", low=0)
     check_number(cfg, "algo.lagrange_init", low=0)
+    check_number(cfg, "algo.lagrange_max", low=0, open_low=True, optional=True)
+    check_integer(cfg, "algo.episode_cost_window", low=1)
     check_number(cfg, "env.reward.diverged_reward")
     check_number(cfg, "time_budget_s", low=0)
     if cfg.algo.target_entropy != "auto":
@@ -125,6 +128,7 @@ def validate_config(cfg: DictConfig) -> None:
         "algo.safe": (True, False),
         "algo.value_network": (True, False),
         "algo.fixed_alpha": (True, False),
+        "env.action_mode": ACTION_MODES,
     }.items():
         check_choice(cfg, key, allowed)
     if cfg.dataset.path and not Path(cfg.dataset.path).exists():

@@ -69,6 +69,7 @@ def evaluate_policy(
         freq_tolerance_hz=float(env_cfg.freq_tolerance_hz),
         sequential=True,
         problem=problem,
+        action_mode=env_cfg.get("action_mode", "reserve_share"),
     )
     env = make_env(base, reward=dict(env_cfg.reward))
     per = {

@@ -315,6 +315,7 @@ def make_setup(cfg: DictConfig) -> Setup:
         "n_actions": n_actions,
         "algo": cfg.algo.name,
         "seed": int(cfg.seed),
+        "action_mode": cfg.env.action_mode,
     }
     return Setup(
         grid,
@@ -332,6 +333,11 @@ def restore(setup: Setup, resume: dict, path: Path) -> Progress:
     """Load a checkpoint's learner, buffer and progress into ``setup`` (layout-checked)."""
     meta = setup.meta
     check_layout(path, resume["meta"], meta["fingerprint"], meta["obs_size"], meta["n_actions"], target="this run")
+    if resume["meta"].get("action_mode", "reserve_share") != meta["action_mode"]:
+        raise CheckpointMismatchError(
+            f"{path}: made with env.action_mode={resume['meta'].get('action_mode', 'reserve_share')!r}, "
+            f"this run has {meta['action_mode']!r}"
+        )
     setup.learner.load_state_dict(resume["learner"])
     load_buffer_state(setup.buffer, resume["buffer"])
     print(f"resumed from {path} at {resume['progress']['frames']} env steps")
