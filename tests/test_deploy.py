@@ -70,8 +70,21 @@ def test_plain_and_exported_policies_match_the_torchrl_actor(grid, tmp_path):
     for served in (exported, scripted):
         assert torch.allclose(served(obs), reference, atol=1e-6)
         assert torch.allclose(served(obs[:1]), reference[:1], atol=1e-6)  # batch size is dynamic
-    with pytest.raises(ValueError, match="onnx"):
-        export_policy(policy, tmp_path / "x", observation_size(grid), fmt="onnx")
+    with pytest.raises(ValueError, match="'onnx'"):
+        export_policy(policy, tmp_path / "x", observation_size(grid), fmt="tflite")
+
+
+def test_onnx_export_matches_the_policy_in_onnxruntime(grid, tmp_path):
+    ort = pytest.importorskip("onnxruntime")
+    policy = deterministic_policy(_actor(grid, 3), grid.n_plant)
+    path = export_policy(policy, tmp_path / "policy.onnx", observation_size(grid), fmt="onnx")
+    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    assert [i.name for i in session.get_inputs()] == ["observation"]
+    for batch in (1, 13):  # the batch dimension is dynamic
+        obs = torch.randn(batch, observation_size(grid))
+        served = session.run(None, {"observation": obs.numpy()})[0]
+        with torch.no_grad():
+            np.testing.assert_allclose(served, policy(obs).numpy(), atol=1e-5, rtol=0)
 
 
 def test_int8_policy_stays_close_and_is_validated_like_any_other(problem, test_split):

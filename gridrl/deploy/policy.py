@@ -121,17 +121,34 @@ def quantize_policy(policy: DeterministicPolicy) -> nn.Module:
 
 def export_policy(policy: DeterministicPolicy, path: str | Path, obs_size: int, fmt: str = "export") -> Path:
     """Write ``policy`` for serving without gridrl: ``fmt="export"`` (``torch.export``, load with
-    ``torch.export.load(path).module()``) or ``"torchscript"`` (``torch.jit.load``). Atomic."""
+    ``torch.export.load(path).module()``), ``"torchscript"`` (``torch.jit.load``) or ``"onnx"`` (input
+    ``observation`` (batch, obs_size) float32, output ``action`` (batch, n_actions); for operators'
+    C++ / .NET stacks through ONNX Runtime; needs the ``deploy`` extra). Atomic."""
     path = Path(path)
     tmp = path.with_name(path.name + ".tmp")
     example = torch.zeros(2, obs_size)
+    batch = torch.export.Dim("batch", min=1, max=1 << 16)
     if fmt == "export":
-        batch = torch.export.Dim("batch", min=1, max=1 << 16)
         program = torch.export.export(policy, (example,), dynamic_shapes={"observation": {0: batch}})
         torch.export.save(program, tmp)
     elif fmt == "torchscript":
         torch.jit.trace(policy, example).save(str(tmp))
+    elif fmt == "onnx":
+        import warnings
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            program = torch.onnx.export(
+                policy.eval(),
+                (example,),
+                input_names=["observation"],
+                output_names=["action"],
+                dynamic_shapes={"observation": {0: batch}},
+                dynamo=True,
+                verbose=False,
+            )
+        program.save(str(tmp))
     else:
-        raise ValueError(f"export format must be 'export' or 'torchscript', got {fmt!r}")
+        raise ValueError(f"export format must be 'export', 'torchscript' or 'onnx', got {fmt!r}")
     tmp.replace(path)
     return path
