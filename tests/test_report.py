@@ -38,5 +38,13 @@ def test_report_for_two_seeds_and_plain_sac(tmp_path):
     assert ensemble["overflow_where_reference_feasible"] == 0 and data["reference"] == "oracle"
     assert ensemble["success_rate"] >= oracle["success_rate"]
     assert sum(ensemble["decisions_by_source"].values()) == 30
+    # the safe agents' policies are saved with the report and build the ensemble in one call
+    saved = sorted(p.name for p in (out / "policies").iterdir())
+    assert saved == ["ssac_seed1.onnx", "ssac_seed1.pt", "ssac_seed2.onnx", "ssac_seed2.pt"]
+    from gridrl.deploy import EnsembleDecider
+    from gridrl.grid import load_grid
+    from gridrl.scenarios.problem import ControlProblem
+
+    assert len(EnsembleDecider.from_report(ControlProblem(load_grid("ieee39")), out).policies) == 2
     md = (out / "report.md").read_text()
     assert "Table II" in md and "Table III" in md and md.count("| ssac seed") >= 2

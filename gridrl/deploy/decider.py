@@ -295,6 +295,14 @@ class EnsembleDecider:
         """From training run folders (or policy files); each is checked against ``problem``."""
         return cls(problem, [load_policy(p, problem)[0] for p in paths], **kwargs)
 
+    @classmethod
+    def from_report(cls, problem: ControlProblem, report_dir: str | Path, **kwargs) -> EnsembleDecider:
+        """From the policies a report saved (``<report_dir>/policies/*.pt``, e.g. ``docs/results/ieee39``)."""
+        paths = sorted(Path(report_dir, "policies").glob("*.pt"))
+        if not paths:
+            raise FileNotFoundError(f"{report_dir}/policies: no saved policies (*.pt) in it")
+        return cls.from_runs(problem, paths, **kwargs)
+
     def _feasible(self, res: PowerFlowResult, gen_setpoint_mw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         count = self.problem.overflow_count(res)
         ok = self.problem.solved(res, gen_setpoint_mw, count)

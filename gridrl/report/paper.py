@@ -15,10 +15,11 @@ import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from gridrl.deploy import EnsembleDecider, Snapshot, policy_from_state, read_policy_file
+from gridrl.deploy import EnsembleDecider, Snapshot, export_policy, policy_from_state, read_policy_file
 from gridrl.errors import InputError
 from gridrl.scenarios.dataset import overflow_table, stored_result
 from gridrl.scenarios.problem import ControlProblem
+from gridrl.training.checkpoint import save_checkpoint
 from gridrl.training.config import grid_from_cfg
 from gridrl.training.evaluation import call_times_ms, evaluate_policy, hardware
 from gridrl.training.loop import eval_dataset
@@ -217,10 +218,14 @@ def make_report(
     ensemble: bool = True,
     max_snapshots: int | None = None,
     command: str = "",
+    save_policies: bool = True,
 ) -> dict:
     """Evaluate every run under ``run_paths`` on its test split and write the report into ``out_dir``.
 
-    All runs must share one grid and one test split (the first run's config defines it).
+    All runs must share one grid and one test split (the first run's config defines it). With
+    ``save_policies``, every safe agent's policy goes to ``out_dir/policies/<algo>_seed<k>.pt`` (loads
+    with ``weights_only=True``; ``EnsembleDecider.from_report(problem, out_dir)`` builds the ensemble
+    from them) and ``.onnx`` (when the ``deploy`` extra is installed).
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -332,6 +337,8 @@ def make_report(
 
     curves = _training_curves(agents)
     figures = _figures(out_dir, agents, curves, per, oracle_diff, optimum_diff)
+    if save_policies:
+        _save_policies(out_dir / "policies", [(a, f) for a, f in zip(agents, files) if a["algo"] != "sac"])
     _write_training_log(out_dir / "training_curves.csv", agents)
     for agent in agents:
         agent["path"] = (
@@ -357,6 +364,31 @@ def make_report(
         writer.writerows(agents + baselines)
     (out_dir / "report.md").write_text(_markdown(report, counts))
     return report
+
+
+def _save_policies(folder: Path, agents_files: list) -> None:
+    """Each agent's policy file as trained (weights, layout meta, config) and, when ONNX export is
+    available, an ``.onnx`` copy checked against the PyTorch policy in ONNX Runtime (to 1e-5)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    for agent, (path, state) in agents_files:
+        name = f"{agent['algo']}_seed{agent['seed']}"
+        save_checkpoint(
+            folder / f"{name}.pt", {"actor": state["actor"], "meta": state["meta"], "config": state["config"]}
+        )
+        try:
+            import onnxruntime as ort
+        except ImportError:
+            continue
+        policy, meta = policy_from_state(state, path)
+        onnx_path = export_policy(policy, folder / f"{name}.onnx", int(meta["obs_size"]), fmt="onnx")
+        obs = torch.randn(8, int(meta["obs_size"]))
+        served = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"]).run(
+            None, {"observation": obs.numpy()}
+        )[0]
+        with torch.no_grad():
+            gap = float(np.abs(served - policy(obs).numpy()).max())
+        if gap > 1e-5:
+            raise RuntimeError(f"{onnx_path}: ONNX Runtime differs from the policy by {gap:.2e} (> 1e-5)")
 
 
 def _ensemble(problem, policies, test, ref: _References) -> dict:
