@@ -219,7 +219,7 @@ def test_non_finite_action_is_refused_and_never_executed(problem, data, monkeypa
     solved_setpoints = []
     solve = problem.solve
     monkeypatch.setattr(
-        problem, "solve", lambda inputs: solved_setpoints.append(inputs.gen_p_mw.copy()) or solve(inputs)
+        problem, "solve", lambda inputs, **kw: solved_setpoints.append(inputs.gen_p_mw.copy()) or solve(inputs, **kw)
     )
 
     decision = EnsembleDecider(problem, [broken, benchmark_agent], fallback="benchmark").decide(snap)

@@ -5,6 +5,7 @@ This follows the paper's recommendation (combine and validate the five agents be
 
 from __future__ import annotations
 
+import os
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -21,7 +22,7 @@ from gridrl.grid import Grid
 from gridrl.powerflow import PowerFlowInputs, PowerFlowResult
 from gridrl.scenarios.dataset import grid_fingerprint
 from gridrl.scenarios.oracle import RedispatchOracle
-from gridrl.scenarios.problem import LIMIT_TOLERANCE_MW, ControlProblem
+from gridrl.scenarios.problem import LIMIT_TOLERANCE_MW, ControlProblem, complex_voltage
 
 ARRAY_FIELDS = ("gen_setpoint_mw", "load_p_mw", "load_q_mvar", "hvdc_p_mw")
 
@@ -214,6 +215,8 @@ class EnsembleDecider:
             (1, n_actions) action; else ``CheckpointMismatchError`` names the agent and both layouts.
         fallback: ``"oracle"`` (``RedispatchOracle``, then the benchmark if the oracle fails) or ``"benchmark"``.
         objective: ``"loss_mw"`` or ``"production_cost_per_h"``: how feasible candidates are ranked.
+        validation_threads: threads of the one power flow that validates the proposals (default: the
+            machine's cores, at most one per proposal).
     """
 
     def __init__(
@@ -223,6 +226,7 @@ class EnsembleDecider:
         fallback: str = "oracle",
         objective: str = "loss_mw",
         oracle: RedispatchOracle | None = None,
+        validation_threads: int | None = None,
     ):
         if fallback not in ("oracle", "benchmark"):
             raise ValueError(f"fallback must be 'oracle' or 'benchmark', got {fallback!r}")
@@ -233,6 +237,7 @@ class EnsembleDecider:
         self.problem, self.grid = problem, problem.grid
         self.policies = list(policies)
         self.fallback, self.objective = fallback, objective
+        self.validation_threads = int(validation_threads or os.cpu_count() or 1)
         self.oracle = oracle if oracle is not None or fallback != "oracle" else RedispatchOracle(problem)
         self.n_actions = self.grid.n_plant + len(self.grid.controllable_loads)
         self._check_policies()
@@ -367,7 +372,10 @@ class EnsembleDecider:
                 imbalance_mw=np.repeat(post.primary_response_mw, m),
                 mode=self._action_modes[valid],
             )
-            res = self.problem.solve(snap.inputs(setpoints, shed))
+            # warm-started from the snapshot's own state, the proposals on parallel threads
+            res = self.problem.solve(
+                snap.inputs(setpoints, shed), v_start=complex_voltage(post), n_threads=min(m, self.validation_threads)
+            )
             ok, count = self._feasible(res, setpoints)
             score = self._objective(res)
             for j, i in enumerate(valid.tolist()):

@@ -216,16 +216,29 @@ class PowerFlowEngine:
             )
 
     # ------------------------------------------------------------------ solve
-    def solve(self, inputs: PowerFlowInputs, chunk_size: int = 4096) -> PowerFlowResult:
-        """Solve every row of ``inputs``; rows that diverge are flagged, never dropped."""
+    def solve(
+        self,
+        inputs: PowerFlowInputs,
+        chunk_size: int = 4096,
+        v_start: np.ndarray | None = None,
+        n_threads: int | None = None,
+    ) -> PowerFlowResult:
+        """Solve every row of ``inputs``; rows that diverge are flagged, never dropped.
+
+        v_start: (n_bus,) complex voltages every row starts Newton from (default ``v_init``, the
+        nominal state): a nearby solved state (the snapshot's own, for re-dispatch candidates) saves
+        iterations and reaches the same solution. n_threads: threads for this call (default the
+        engine's)."""
         self._validate(inputs)
-        if inputs.batch_size > chunk_size:
-            parts = [
-                self._solve_chunk(inputs.rows(slice(s, s + chunk_size)))
-                for s in range(0, inputs.batch_size, chunk_size)
-            ]
-            return PowerFlowResult.concatenate(parts)
-        return self._solve_chunk(inputs)
+        start = self.v_init if v_start is None else np.ascontiguousarray(v_start, dtype=np.complex128)
+        if start.shape != (self.grid.n_bus,):
+            raise ValueError(f"v_start has shape {start.shape}, expected ({self.grid.n_bus},)")
+        threads = self.n_threads if n_threads is None else int(n_threads)
+        parts = [
+            self._solve_chunk(inputs.rows(slice(s, s + chunk_size)), start, threads)
+            for s in range(0, inputs.batch_size, chunk_size)
+        ]
+        return parts[0] if len(parts) == 1 else PowerFlowResult.concatenate(parts)
 
     def reset_solvers(self) -> None:
         """Drop the cached batched solvers. A reused lightsim2grid sweep carries state between solves
@@ -247,10 +260,11 @@ class PowerFlowEngine:
             self._sweeps[batch] = sweep
         return sweep
 
-    def _solve_chunk(self, inputs: PowerFlowInputs) -> PowerFlowResult:
+    def _solve_chunk(self, inputs: PowerFlowInputs, v_start: np.ndarray, n_threads: int) -> PowerFlowResult:
         g = self.grid
         batch = inputs.batch_size
         sweep = self._sweep(batch)
+        sweep.nb_thread = n_threads
         c = np.ascontiguousarray
         sweep.modify_load_p(c(inputs.load_p_mw, dtype=np.float64))
         sweep.modify_load_q(c(inputs.load_q_mvar, dtype=np.float64))
@@ -275,7 +289,7 @@ class PowerFlowEngine:
             if len(self._trafo_rows):
                 sweep.set_contingency_trafos(trafo_mask)
             self._sweep_masks[batch] = (line_mask, trafo_mask)
-        sweep.compute(self.v_init, self.max_iter, self.tol)
+        sweep.compute(v_start, self.max_iter, self.tol)
 
         converged = np.asarray(sweep.converged_mask(), dtype=bool)
         n_iter = np.asarray(sweep.get_row_nb_iter(), dtype=np.int64).reshape(batch)

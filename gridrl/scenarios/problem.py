@@ -117,7 +117,7 @@ class ControlProblem:
         gen_p = result.gen_p_mw.copy()  # adopt the primary response as the balanced dispatch
         inputs.gen_p_mw = gen_p
         result = self.engine.solve(inputs)
-        self.engine.v_init = _complex_voltage(result)
+        self.engine.v_init = complex_voltage(result)
         return NominalState(
             gen_p_mw=gen_p[0],
             load_p_mw=inputs.load_p_mw[0],
@@ -213,9 +213,11 @@ class ControlProblem:
         """
         return share_change(gen_p_mw, imbalance_mw, self.grid.gen_p_min_mw, self.grid.gen_p_max_mw)
 
-    def solve(self, inputs: PowerFlowInputs) -> PowerFlowResult:
-        return self.engine.solve(inputs)
+    def solve(self, inputs: PowerFlowInputs, **kwargs) -> PowerFlowResult:
+        """``PowerFlowEngine.solve`` (keywords ``v_start``, ``n_threads``, ``chunk_size``)."""
+        return self.engine.solve(inputs, **kwargs)
 
 
-def _complex_voltage(result: PowerFlowResult) -> np.ndarray:
+def complex_voltage(result: PowerFlowResult) -> np.ndarray:
+    """(n_bus,) complex bus voltages (p.u.) of the first row of ``result``: a warm start for later solves."""
     return (result.bus_vm_pu[0] * np.exp(1j * np.deg2rad(result.bus_va_deg[0]))).astype(np.complex128)
