@@ -20,7 +20,8 @@ def main(cfg: DictConfig) -> float:
     print(table_ii([result]))
     print(
         f"overflows met while training: {result['train_cost_cumulative']:.0f}; "
-        f"{result['train_frames']} env steps in {result['train_seconds']:.0f} s"
+        f"{result['train_frames']} env steps in {result['train_seconds']:.0f} s; "
+        f"peak memory {result['peak_rss_mb']:.0f} MB"
     )
     print(
         f"full report (Tables II-III, figures, oracle, validated ensemble): "

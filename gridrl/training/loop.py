@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import csv
 import json
+import resource
 import time
 from dataclasses import dataclass, field
 from functools import partial
@@ -434,6 +435,7 @@ def finish(cfg, run_dir: Path, setup: Setup, progress: Progress, start: float) -
         train_cost_cumulative=progress.train_cost,
         train_frames=progress.frames,
         dropped_nonfinite_transitions=progress.dropped,
+        peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,  # Linux reports KiB
         train_seconds=progress.history[-1]["seconds"] if progress.history else time.perf_counter() - start,
     )
     np.savez(run_dir / "eval_per_snapshot.npz", **final.pop("per_snapshot"))
