@@ -24,6 +24,7 @@ def main(cfg: DictConfig) -> None:
         out,
         ensemble=bool(cfg.ensemble),
         max_snapshots=cfg.max_snapshots,
+        dataset_path=to_absolute_path(str(cfg.dataset)) if cfg.dataset else None,
         command="python recipes/evaluate.py " + " ".join(sys.argv[1:]),
     )
     print((out / "report.md").read_text())

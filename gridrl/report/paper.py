@@ -219,10 +219,12 @@ def make_report(
     max_snapshots: int | None = None,
     command: str = "",
     save_policies: bool = True,
+    dataset_path: str | Path | None = None,
 ) -> dict:
     """Evaluate every run under ``run_paths`` on its test split and write the report into ``out_dir``.
 
-    All runs must share one grid and one test split (the first run's config defines it). With
+    All runs must share one grid and one test split (the first run's config defines it, or
+    ``dataset_path``: a dataset from ``make_dataset`` whose test split is used instead). With
     ``save_policies``, every safe agent's policy goes to ``out_dir/policies/<algo>_seed<k>.pt`` (loads
     with ``weights_only=True``; ``EnsembleDecider.from_report(problem, out_dir)`` builds the ensemble
     from them) and ``.onnx`` (when the ``deploy`` extra is installed).
@@ -239,6 +241,8 @@ def make_report(
     cfg: DictConfig = OmegaConf.create(states[0]["config"])
     grid = grid_from_cfg(cfg.grid)
     problem = ControlProblem(grid, freq_tolerance_hz=float(cfg.env.freq_tolerance_hz))
+    if dataset_path is not None:  # another labelled test split of the same grid layout (fingerprint-checked)
+        cfg.dataset.path = str(dataset_path)
     test, _ = eval_dataset(cfg, grid, problem)
     if "oracle" not in test.keys():
         raise InputError(
