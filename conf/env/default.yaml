@@ -1,6 +1,7 @@
 batch_size: 16            # envs stepped together in one threaded power-flow call
 max_steps: 1              # the paper's one-shot decision
-action_mode: reserve_share  # reserve_share (eq. 18) | benchmark_residual (eq. 18, then the benchmark covers the rest)
+action_mode: benchmark_residual  # eq. 18, then the proportional benchmark covers what is left of the imbalance
+                                # (a zero action is the benchmark) | reserve_share: eq. 18 alone, as printed
 freq_tolerance_hz: 0.02
 reward:                   # eq. 19-22
   e1: 1.0
