@@ -22,6 +22,8 @@ dataset:
   n_test: 1000
   seed: 12345             # the held-out snapshots' seed (training samples use the run's seed)
   oracle: true
+  oracle_preset: near_optimal  # the test split's oracle labels (the deployed fallback is the fast preset)
+  optimum: false          # label the test split with the AC-OPF optimum too (the report's reference)
   n_workers: 1
   cache_dir: ${hydra:runtime.cwd}/data/datasets
 checkpoint:

@@ -1,4 +1,7 @@
-"""Generate a labelled snapshot dataset: ``python recipes/make_dataset.py grid=ieee39 n_snapshots=... seed=...``."""
+"""Generate a labelled snapshot dataset: ``python recipes/make_dataset.py grid=ieee39 n_snapshots=... seed=...``.
+
+Resumable: a killed run started again with the same settings continues at the next chunk.
+"""
 
 import json
 
@@ -19,16 +22,24 @@ def main(cfg: DictConfig) -> None:
         seed=cfg.seed,
         chunk_size=cfg.chunk_size,
         n_workers=cfg.n_workers,
+        n_threads=cfg.n_threads,
         oracle=cfg.oracle,
+        oracle_preset=cfg.oracle_preset,
+        optimum=cfg.optimum,
+        oracle_train=cfg.oracle_train,
         store_states=cfg.store_states,
         freq_tolerance_hz=cfg.freq_tolerance_hz,
     )
     grid = grid_from_cfg(cfg.grid)
     print(grid.summary())
-    train, test, meta = make_dataset(grid, config, out_dir=cfg.out_dir)
+    train, test, meta = make_dataset(grid, config, out_dir=cfg.out_dir, restart=bool(cfg.restart))
+    timing = meta["timing"]
     print(
         f"wrote {cfg.out_dir}: {meta['n_train']} train / {meta['n_test']} test snapshots "
-        f"in {meta['seconds']:.1f} s ({meta['snapshots_per_s']:.0f} snapshots/s)"
+        f"in {meta['seconds']:.1f} s ({meta['snapshots_per_s']:.0f} snapshots/s"
+        + (f"; {meta['resumed_chunks']} of {meta['chunks']} chunks resumed" if meta["resumed_chunks"] else "")
+        + f"); labels: train {', '.join(meta['labels']['train'])}, test {', '.join(meta['labels']['test'])}; "
+        f"{timing['power_flows_per_snapshot']:.0f} power flows per snapshot"
     )
     for name, split in (("train", train), ("test", test)):
         if split.batch_size[0] == 0:

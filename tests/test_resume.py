@@ -49,7 +49,7 @@ def test_killed_run_resumes_to_the_uninterrupted_result(tmp_path, monkeypatch):
     resumed = loop.train(cfg, tmp_path / "killed")
     assert calls[0] == 512 and calls[1:] == [1024, 1536]
 
-    timing = {"train_seconds", "mean_decision_ms", "hardware"}
+    timing = {"train_seconds", "mean_decision_ms", "hardware", "peak_rss_mb"}
     assert {k: v for k, v in resumed.items() if k not in timing} == {k: v for k, v in whole.items() if k not in timing}
     a = read_checkpoint(tmp_path / "whole" / "policy.pt")["actor"]
     b = read_checkpoint(tmp_path / "killed" / "policy.pt")["actor"]

@@ -2,6 +2,7 @@
 
 * Datasets are reproducible bit for bit (same seed, any number of workers) and survive a save/load
   round trip; the saved folder appears whole; a bad folder or config fails with a clear message.
+  (Resuming, labels per split, threads and warm starts: ``tests/test_dataset_pipeline.py``.)
 * The sampler obeys its physics: load factors, lost MW, primary response, balanced pre-disturbance
   state, benchmark shares proportional to up-reserves within generator limits.
 * The paper's premise holds on the default overlay: the benchmark leaves overflows, the oracle
@@ -24,6 +25,8 @@ import torch
 
 from gridrl.powerflow import PowerFlowEngine, PowerFlowInputs
 from gridrl.scenarios.dataset import (
+    TIMING_LEAVES,
+    Chunk,
     DatasetConfig,
     batch_to_tensordict,
     generate_snapshots,
@@ -36,8 +39,6 @@ from gridrl.scenarios.oracle import RedispatchOracle, admittance_matrix, loss_se
 from gridrl.scenarios.sampler import SnapshotSampler
 
 REPO = Path(__file__).resolve().parents[1]
-# wall-clock timings stored in a dataset: the only leaves allowed to differ between identical runs
-TIMING_LEAVES = {("oracle", "solve_ms")}
 SMALL = dict(n_snapshots=64, test_size=16, seed=3, chunk_size=16, oracle=True)
 
 
@@ -64,8 +65,12 @@ def small_dataset(grid):
 
 @pytest.fixture(scope="module")
 def premise_data(grid):
-    """The issue's acceptance sample: N=300, seed=0, default overlay and config otherwise."""
-    return generate_snapshots(grid, DatasetConfig(n_snapshots=300, test_size=0, seed=0), progress=False)
+    """The issue's acceptance sample: N=300, seed=0, default overlay and config otherwise (all of it
+    oracle-labelled: the train split gets the oracle only on request)."""
+    train, _ = generate_snapshots(
+        grid, DatasetConfig(n_snapshots=300, test_size=0, seed=0, oracle_train=True), progress=False
+    )
+    return train
 
 
 def _leaves(td) -> list:
@@ -86,9 +91,11 @@ def test_same_seed_gives_identical_dataset(grid, small_dataset):
     for a, b in ((train, train2), (test, test2)):
         differing = _differing_leaves(a, b)
         # every leaf but the oracle's wall-clock timing is bit for bit equal
-        assert differing <= TIMING_LEAVES, f"non-reproducible leaves: {sorted(differing - TIMING_LEAVES)}"
+        assert differing <= set(TIMING_LEAVES), f"non-reproducible leaves: {sorted(differing - set(TIMING_LEAVES))}"
         for key in TIMING_LEAVES:
-            assert torch.isfinite(a[key]).all() and (a[key] > 0).all()
+            if key in a.keys(include_nested=True):
+                assert torch.isfinite(a[key]).all() and (a[key] > 0).all()
+    assert ("oracle", "solve_ms") in test.keys(include_nested=True)
 
 
 def test_workers_do_not_change_dataset(grid, small_dataset):
@@ -96,7 +103,9 @@ def test_workers_do_not_change_dataset(grid, small_dataset):
     train2, test2, _ = make_dataset(grid, DatasetConfig(**SMALL, n_workers=2), progress=False)
     for a, b in ((train, train2), (test, test2)):
         differing = _differing_leaves(a, b)
-        assert differing <= TIMING_LEAVES, f"n_workers=2 differs from 1 in {sorted(differing - TIMING_LEAVES)}"
+        assert differing <= set(TIMING_LEAVES), (
+            f"n_workers=2 differs from 1 in {sorted(differing - set(TIMING_LEAVES))}"
+        )
 
 
 def test_chunk_does_not_depend_on_history(grid):
@@ -106,13 +115,17 @@ def test_chunk_does_not_depend_on_history(grid):
 
     config = DatasetConfig(**SMALL)
     seeds = np.random.SeedSequence(config.seed).spawn(3)
+    chunks = [Chunk(i, 8 * i, 8, 4) for i in range(3)]  # half of each chunk oracle-labelled
     ds._init_worker(grid, config)
-    forward = [ds._run_chunk((s, 8)) for s in seeds]
+    forward = [ds._run_chunk((c, s))[1] for c, s in zip(chunks, seeds)]
     ds._init_worker(grid, config)
-    backward = [ds._run_chunk((s, 8)) for s in reversed(seeds)][::-1]
+    backward = [ds._run_chunk((c, s))[1] for c, s in reversed(list(zip(chunks, seeds)))][::-1]
     for a, b in zip(forward, backward):
-        differing = _differing_leaves(a, b)
-        assert differing <= TIMING_LEAVES, f"chunk depends on solve history: {sorted(differing - TIMING_LEAVES)}"
+        assert sorted(a) == sorted(b) == ["oracle", "samples"]
+        for name in a:
+            assert sorted(a[name]) == sorted(b[name])
+            differing = {(name,) + k for k in a[name] if not np.array_equal(a[name][k], b[name][k])}
+            assert differing <= set(TIMING_LEAVES), f"chunk depends on solve history: {sorted(differing)}"
 
 
 def test_different_seed_differs(grid, small_dataset):
@@ -272,11 +285,11 @@ def test_loss_sensitivities_match_finite_differences(grid, problem):
 
 # ---------------------------------------------------------------------------------------------- table, config
 def test_overflow_table(small_dataset):
-    train, _, _ = small_dataset
-    n = train.batch_size[0]
+    _, test, _ = small_dataset
+    n = test.batch_size[0]
     rows = {
-        "Benchmark": train["benchmark", "overflow_count"].numpy(),
-        "Oracle": train["oracle", "overflow_count"].numpy(),
+        "Benchmark": test["benchmark", "overflow_count"].numpy(),
+        "Oracle": test["oracle", "overflow_count"].numpy(),
     }
     table = overflow_table(rows)
     lines = table.splitlines()

@@ -10,16 +10,36 @@ A snapshot's life:
      solved.
 Topology changes (one branch out, drawn from the candidates) apply to the whole snapshot, as the
 paper's historical snapshots reflect the topology they were taken in.
+
+Three power flows per snapshot, and no fewer: the setpoints are the pre-disturbance state's solved
+outputs (the loss change of the new demand is only estimated before it), the benchmark's correction
+is the post-disturbance state's primary response, and its loss label needs its own solve. Each stage
+is one batched call over the rows (``ControlProblem(grid, n_threads=...)`` threads).
+
+Warm starts. lightsim2grid's sweep starts every row of a call from one voltage vector. The pre state
+starts from the nominal state (the engine's ``v_init``). The post and benchmark states start from the
+nominal case solved with the same block (HVDC infeed and poles) and, for the benchmark, its
+correction: rows are solved in one call per block class. That takes the post and benchmark solves
+from 3.5-4 Newton iterations to 3 on the bundled grids, 9 per snapshot instead of about 11 (3 is the
+floor for a start shared by a call's rows; starting each row from its own pre-disturbance state, one
+call per row, takes 4 on ACTIVSg2000). The solutions are those of a flat start to solver tolerance
+(``tests/test_dataset_pipeline.py``).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import time
+from dataclasses import dataclass, fields
 
 import numpy as np
 
+from gridrl.grid.matpower import BUS_TYPE, REF_BUS_TYPE, VA, VM
 from gridrl.powerflow import PowerFlowInputs, PowerFlowResult
 from gridrl.scenarios.problem import ControlProblem, share_change
+
+#: where a sampler's power flows start: "block" (the nominal case under the row's block, see the module
+#: docstring), "nominal" (every solve from the nominal state) or "flat" (1 p.u., 0 degrees)
+WARM_STARTS = ("block", "nominal", "flat")
 
 
 @dataclass
@@ -60,6 +80,16 @@ class SnapshotBatch:
         )
 
 
+@dataclass
+class SolveStats:
+    """What a sampler's power flows cost: batched calls, rows, Newton iterations, seconds in ``solve``."""
+
+    calls: int = 0
+    rows: int = 0
+    iterations: int = 0
+    seconds: float = 0.0
+
+
 def outage_candidates(problem: ControlProblem) -> np.ndarray:
     """Branch rows a snapshot may take out of service (``Grid.outage_candidate_rows``).
 
@@ -70,12 +100,38 @@ def outage_candidates(problem: ControlProblem) -> np.ndarray:
     return problem.grid.outage_candidate_rows()
 
 
-class SnapshotSampler:
-    """Draws snapshots for a ``ControlProblem``; the same seed gives the same snapshots bit for bit."""
+def flat_start(problem: ControlProblem) -> np.ndarray:
+    """(n_bus,) complex flat start: 1 p.u. and 0 degrees, the reference bus at its case voltage."""
+    case = problem.grid.case
+    v = np.ones(problem.grid.n_bus, dtype=np.complex128)
+    ref = np.flatnonzero(case.bus[:, BUS_TYPE] == REF_BUS_TYPE)
+    v[ref] = case.bus[ref, VM] * np.exp(1j * np.deg2rad(case.bus[ref, VA]))
+    return v
 
-    def __init__(self, problem: ControlProblem):
+
+def _voltage(result: PowerFlowResult, row: int = 0) -> np.ndarray:
+    return result.bus_vm_pu[row] * np.exp(1j * np.deg2rad(result.bus_va_deg[row]))
+
+
+class SnapshotSampler:
+    """Draws snapshots for a ``ControlProblem``; the same seed gives the same snapshots bit for bit.
+
+    Args:
+        warm_start: one of ``WARM_STARTS`` (where the power flows start; "block" unless comparing).
+
+    ``stats`` counts the power flows solved; set ``solve_log`` to a list to record every batched
+    call as ``(v_init, inputs)`` (to replay the identical solves, e.g. to time them alone).
+    """
+
+    def __init__(self, problem: ControlProblem, warm_start: str = "block"):
+        if warm_start not in WARM_STARTS:
+            raise ValueError(f"warm_start={warm_start!r}: must be one of {list(WARM_STARTS)}")
         self.problem = problem
+        self.warm_start = warm_start
         self._candidates: np.ndarray | None = None
+        self._starts: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] | None = None
+        self.stats = SolveStats()
+        self.solve_log: list | None = None
 
     def draw_inputs(self, n: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
         """Random part of ``n`` snapshots (no power flow)."""
@@ -123,16 +179,91 @@ class SnapshotSampler:
         d = self.draw_inputs(n, rng)
         return self.solve_inputs(d)
 
+    # ------------------------------------------------------------------ power flows
+    def _solve(self, inputs: PowerFlowInputs, v_init: np.ndarray | None) -> PowerFlowResult:
+        """One batched solve from ``v_init`` (None: the engine's own, the nominal state)."""
+        engine = self.problem.engine
+        saved = engine.v_init
+        if v_init is not None:
+            engine.v_init = v_init
+        if self.solve_log is not None:
+            self.solve_log.append((engine.v_init.copy(), inputs))
+        start = time.perf_counter()
+        try:
+            result = self.problem.solve(inputs)
+        finally:
+            engine.v_init = saved
+        s = self.stats
+        s.seconds += time.perf_counter() - start
+        s.calls += 1
+        s.rows += inputs.batch_size
+        s.iterations += int(result.n_iter.sum())
+        return result
+
+    def _solve_by_block(self, inputs: PowerFlowInputs, d: dict[str, np.ndarray], stage: int) -> PowerFlowResult:
+        """Solve the rows one call per block class, each from its class's start (``stage`` 0: the
+        post-disturbance start, 1: the benchmark's); rows come back in their order."""
+        if self.warm_start != "block":
+            return self._solve(inputs, self._plain_start())
+        starts = self.block_starts()
+        keys = d["blocked_hvdc"].astype(np.int64) * (1 + int(d["blocked_poles"].max(initial=0))) + d["blocked_poles"]
+        classes = np.unique(keys)
+        if len(classes) == 1:
+            row = 0
+            return self._solve(inputs, starts[(int(d["blocked_hvdc"][row]), int(d["blocked_poles"][row]))][stage])
+        out: dict[str, np.ndarray] = {}
+        for key in classes:
+            rows = np.flatnonzero(keys == key)
+            block = (int(d["blocked_hvdc"][rows[0]]), int(d["blocked_poles"][rows[0]]))
+            part = self._solve(inputs.rows(rows), starts[block][stage])
+            for f in fields(PowerFlowResult):
+                value = getattr(part, f.name)
+                if f.name not in out:
+                    out[f.name] = np.empty((inputs.batch_size,) + value.shape[1:], dtype=value.dtype)
+                out[f.name][rows] = value
+        return PowerFlowResult(**out)
+
+    def _plain_start(self) -> np.ndarray | None:
+        return flat_start(self.problem) if self.warm_start == "flat" else None
+
+    def block_starts(self) -> dict[tuple[int, int], tuple[np.ndarray, np.ndarray]]:
+        """(blocked HVDC index, blocked poles) -> (post-disturbance start, benchmark start): the nominal
+        case solved with that block, and with the benchmark's correction of it. Solved once, on fresh
+        solvers (so that they do not depend on what the engine solved before)."""
+        if self._starts is not None:
+            return self._starts
+        p, engine = self.problem, self.problem.engine
+        nominal = p.nominal
+        starts = {}
+        engine.reset_solvers()
+        for h, hvdc in enumerate(p.grid.hvdc):
+            for poles in sorted({1, hvdc.poles}):
+                inputs = engine.case_inputs(1)
+                inputs.gen_p_mw = nominal.gen_p_mw[None].copy()
+                inputs.hvdc_p_mw = nominal.hvdc_p_mw[None].copy()
+                inputs.hvdc_p_mw[0, h] -= hvdc.p_mw * poles / hvdc.poles
+                post = engine.solve(inputs)
+                if not post.converged[0]:
+                    starts[(h, poles)] = (engine.v_init, engine.v_init)
+                    continue
+                inputs.gen_p_mw = p.benchmark_setpoints(inputs.gen_p_mw, post.primary_response_mw)
+                bench = engine.solve(inputs)
+                starts[(h, poles)] = (_voltage(post), _voltage(bench) if bench.converged[0] else _voltage(post))
+        engine.reset_solvers()
+        self._starts = starts
+        return starts
+
     def solve_inputs(self, d: dict[str, np.ndarray]) -> SnapshotBatch:
         p = self.problem
-        pre = p.solve(
+        pre = self._solve(
             PowerFlowInputs(
                 load_p_mw=d["load_p_mw"],
                 load_q_mvar=d["load_q_mvar"],
                 gen_p_mw=d["gen_p_mw"],
                 hvdc_p_mw=d["pre_hvdc_p_mw"],
                 branch_outage=d["branch_outage"],
-            )
+            ),
+            self._plain_start(),
         )
         # the pre-disturbance state is balanced: its solved outputs are the setpoints, clipped to the unit
         # limits (a unit at Pmax can take a little primary response above it; out-of-service units stay 0,
@@ -156,8 +287,8 @@ class SnapshotSampler:
             benchmark=None,
             benchmark_setpoint_mw=None,
         )  # type: ignore[arg-type]
-        batch.post = p.solve(batch.post_inputs())
+        batch.post = self._solve_by_block(batch.post_inputs(), d, 0)
         imbalance = np.where(batch.post.converged, batch.post.primary_response_mw, d["lost_mw"])
         batch.benchmark_setpoint_mw = p.benchmark_setpoints(setpoint, imbalance)
-        batch.benchmark = p.solve(batch.post_inputs(batch.benchmark_setpoint_mw))
+        batch.benchmark = self._solve_by_block(batch.post_inputs(batch.benchmark_setpoint_mw), d, 1)
         return batch

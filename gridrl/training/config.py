@@ -129,6 +129,9 @@ def validate_config(cfg: DictConfig) -> None:
         "algo.value_network": (True, False),
         "algo.fixed_alpha": (True, False),
         "env.action_mode": ACTION_MODES,
+        "dataset.oracle": (True, False),
+        "dataset.oracle_preset": ("fast", "near_optimal"),
+        "dataset.optimum": (True, False),
     }.items():
         check_choice(cfg, key, allowed)
     if cfg.dataset.path and not Path(cfg.dataset.path).exists():

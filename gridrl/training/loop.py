@@ -74,11 +74,13 @@ def eval_dataset(cfg: DictConfig, grid, problem: ControlProblem | None = None):
             test_size=int(cfg.dataset.n_test),
             seed=int(cfg.dataset.seed),
             oracle=bool(cfg.dataset.oracle),
+            oracle_preset=str(cfg.dataset.get("oracle_preset", "near_optimal")),
+            optimum=bool(cfg.dataset.get("optimum", False)),
             n_workers=int(cfg.dataset.n_workers),
             freq_tolerance_hz=float(cfg.env.freq_tolerance_hz),
         )
         if not _cache_is_current(out, config, fingerprint):
-            make_dataset(grid, config, out_dir=out, progress=False)
+            make_dataset(grid, config, out_dir=out, progress=False, restart=True)
     _, test, meta = load_dataset(out)
     if fingerprint is not None and meta.get("fingerprint") != fingerprint:
         raise CheckpointMismatchError(
@@ -92,7 +94,7 @@ def _cache_is_current(out: Path, config: DatasetConfig, fingerprint: str | None)
     if not meta_file.is_file():
         return False
     meta = json.loads(meta_file.read_text())
-    keys = ("n_snapshots", "test_size", "seed", "oracle", "freq_tolerance_hz")
+    keys = ("n_snapshots", "test_size", "seed", "oracle", "oracle_preset", "optimum", "freq_tolerance_hz")
     made = {k: meta.get("config", {}).get(k) for k in keys}
     wanted = {k: getattr(config, k) for k in made}
     return (
