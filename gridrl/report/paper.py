@@ -16,7 +16,9 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from gridrl.deploy import EnsembleDecider, Snapshot, export_policy, policy_from_state, read_policy_file
+from gridrl.envs import observation_vector
 from gridrl.errors import InputError
+from gridrl.powerflow import PowerFlowResult
 from gridrl.scenarios.dataset import overflow_table, stored_result
 from gridrl.scenarios.problem import ControlProblem
 from gridrl.training.checkpoint import save_checkpoint
@@ -342,7 +344,10 @@ def make_report(
     curves = _training_curves(agents)
     figures = _figures(out_dir, agents, curves, per, oracle_diff, optimum_diff)
     if save_policies:
-        _save_policies(out_dir / "policies", [(a, f) for a, f in zip(agents, files) if a["algo"] != "sac"])
+        observations = _test_observations(problem, test[: min(n, 64)])
+        _save_policies(
+            out_dir / "policies", [(a, f) for a, f in zip(agents, files) if a["algo"] != "sac"], observations
+        )
     _write_training_log(out_dir / "training_curves.csv", agents)
     for agent in agents:
         agent["path"] = (
@@ -370,9 +375,21 @@ def make_report(
     return report
 
 
-def _save_policies(folder: Path, agents_files: list) -> None:
+def _test_observations(problem: ControlProblem, snapshots) -> torch.Tensor:
+    """(N, obs_size) observations of test snapshots (their stored post-disturbance states, else solved)."""
+    post = stored_result(snapshots, "post")
+    if post is None:
+        post = problem.solve(Snapshot.from_mapping(snapshots[0]).inputs()) if snapshots.batch_size[0] == 1 else None
+    if post is None:
+        rows = [Snapshot.from_mapping(snapshots[i]) for i in range(snapshots.batch_size[0])]
+        post = PowerFlowResult.concatenate([problem.solve(r.inputs()) for r in rows])
+    return torch.as_tensor(observation_vector(problem, post), dtype=torch.float32)
+
+
+def _save_policies(folder: Path, agents_files: list, observations: torch.Tensor) -> None:
     """Each agent's policy file as trained (weights, layout meta, config) and, when ONNX export is
-    available, an ``.onnx`` copy checked against the PyTorch policy in ONNX Runtime (to 1e-5)."""
+    available, an ``.onnx`` copy checked against the PyTorch policy in ONNX Runtime on the test
+    split's ``observations`` (to 1e-5)."""
     folder.mkdir(parents=True, exist_ok=True)
     for agent, (path, state) in agents_files:
         name = f"{agent['algo']}_seed{agent['seed']}"
@@ -385,7 +402,7 @@ def _save_policies(folder: Path, agents_files: list) -> None:
             continue
         policy, meta = policy_from_state(state, path)
         onnx_path = export_policy(policy, folder / f"{name}.onnx", int(meta["obs_size"]), fmt="onnx")
-        obs = torch.randn(8, int(meta["obs_size"]))
+        obs = observations
         served = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"]).run(
             None, {"observation": obs.numpy()}
         )[0]
