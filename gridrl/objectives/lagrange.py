@@ -149,7 +149,26 @@ class GradientLagrangeMultiplier(LagrangeMultiplier):
         return group
 
 
-class PIDLagrangeMultiplier(LagrangeMultiplier):
+class _SteppedMultiplier(LagrangeMultiplier):
+    """A multiplier held in a ``multiplier`` buffer and moved by :meth:`step`, not by gradient
+    (:meth:`loss` is a constant zero, so summing it with other losses is harmless)."""
+
+    def __init__(self, init: float, max_value: float | None) -> None:
+        super().__init__(max_value=max_value)
+        _check_non_negative("init", init)
+        if max_value is not None and init > max_value:
+            raise ValueError(f"init={init} exceeds max_value={max_value}.")
+        self.register_buffer("multiplier", torch.tensor(float(init)))
+
+    @property
+    def value(self) -> Tensor:
+        return self.multiplier.clone()
+
+    def loss(self, violation: Tensor) -> Tensor:
+        return torch.zeros((), dtype=self.multiplier.dtype, device=self.multiplier.device)
+
+
+class PIDLagrangeMultiplier(_SteppedMultiplier):
     r"""PID Lagrangian multiplier (Stooke, Achiam & Abbeel, 2020).
 
     Each :meth:`step` with violation :math:`e_k = J_c - \bar C` sets
@@ -188,25 +207,15 @@ class PIDLagrangeMultiplier(LagrangeMultiplier):
         init: float = 0.0,
         max_value: float | None = None,
     ) -> None:
-        super().__init__(max_value=max_value)
-        for name, gain in (("kp", kp), ("ki", ki), ("kd", kd), ("init", init)):
+        for name, gain in (("kp", kp), ("ki", ki), ("kd", kd)):
             _check_non_negative(name, gain)
-        if max_value is not None and init > max_value:
-            raise ValueError(f"init={init} exceeds max_value={max_value}.")
+        super().__init__(init, max_value)
         self.kp = float(kp)
         self.ki = float(ki)
         self.kd = float(kd)
-        self.register_buffer("multiplier", torch.tensor(float(init)))
         self.register_buffer("integral", torch.tensor(float(init)))
         self.register_buffer("previous_violation", torch.tensor(0.0))
         self.register_buffer("has_previous", torch.tensor(False))
-
-    @property
-    def value(self) -> Tensor:
-        return self.multiplier.clone()
-
-    def loss(self, violation: Tensor) -> Tensor:
-        return torch.zeros((), dtype=self.multiplier.dtype, device=self.multiplier.device)
 
     @torch.no_grad()
     def step(self, violation: Tensor) -> None:
@@ -250,7 +259,7 @@ class FixedLagrangeMultiplier(LagrangeMultiplier):
         return torch.zeros((), dtype=self.fixed_value.dtype, device=self.fixed_value.device)
 
 
-class ProjectedLagrangeMultiplier(LagrangeMultiplier):
+class ProjectedLagrangeMultiplier(_SteppedMultiplier):
     r"""Eq. 16 as a plain projected step with its own rate :math:`\sigma`:
     :math:`\lambda \leftarrow \mathrm{clamp}(\lambda + \sigma (J_c - \bar C), 0, \lambda_{max})`.
 
@@ -268,20 +277,9 @@ class ProjectedLagrangeMultiplier(LagrangeMultiplier):
     """
 
     def __init__(self, lr: float, init: float = 0.0, max_value: float | None = None) -> None:
-        super().__init__(max_value=max_value)
         _check_non_negative("lr", lr)
-        _check_non_negative("init", init)
-        if max_value is not None and init > max_value:
-            raise ValueError(f"init={init} exceeds max_value={max_value}.")
+        super().__init__(init, max_value)
         self.lr = float(lr)
-        self.register_buffer("multiplier", torch.tensor(float(init)))
-
-    @property
-    def value(self) -> Tensor:
-        return self.multiplier.clone()
-
-    def loss(self, violation: Tensor) -> Tensor:
-        return torch.zeros((), dtype=self.multiplier.dtype, device=self.multiplier.device)
 
     @torch.no_grad()
     def step(self, violation: Tensor) -> None:
