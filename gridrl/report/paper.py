@@ -157,6 +157,38 @@ def _write_training_log(path: Path, agents: list[dict]) -> None:
                         writer.writerow({**row, "algo": agent["algo"], "seed": agent["seed"]})
 
 
+LAMBDA_COST_FIGURE = "fig7_lambda_and_training_cost.png"
+
+
+def lambda_cost_figure(training_curves: Path, out_path: Path) -> bool:
+    """Beyond the paper: the multiplier and the cumulative training cost (eq. 13) of every seed against
+    env steps, SSAC and SAC side by side, from a report's ``training_curves.csv``. False without data."""
+    with open(training_curves) as f:
+        rows = [r for r in csv.DictReader(f) if r.get("lagrange") not in (None, "")]
+    if not rows:
+        return False
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax_lambda, ax_cost) = plt.subplots(1, 2, figsize=(10, 3.5))
+    colors = {"ssac": "tab:blue", "sac": "tab:orange"}
+    for key in sorted({(r["algo"], r["seed"]) for r in rows}):
+        mine = [r for r in rows if (r["algo"], r["seed"]) == key]
+        frames = [int(r["frames"]) for r in mine]
+        style = {"color": colors.get(key[0], "tab:gray"), "lw": 1.0, "alpha": 0.8}
+        label = key[0] if key[1] == min(r["seed"] for r in rows if r["algo"] == key[0]) else None
+        ax_lambda.plot(frames, [float(r["lagrange"]) for r in mine], label=label, **style)
+        ax_cost.plot(frames, [float(r["train_cost_cumulative"]) for r in mine], label=label, **style)
+    ax_lambda.set_xlabel("env steps"), ax_lambda.set_ylabel("lambda"), ax_lambda.set_title("Lagrange multiplier")
+    ax_cost.set_xlabel("env steps"), ax_cost.set_ylabel("overflows met (eq. 13, cumulative)")
+    ax_cost.set_title("training cost per seed")
+    ax_lambda.legend(fontsize=8), ax_cost.legend(fontsize=8)
+    fig.tight_layout(), fig.savefig(out_path, dpi=120), plt.close(fig)
+    return True
+
+
 def _figures(
     out_dir: Path, agents: list[dict], curves: dict, per: dict, oracle_diff: np.ndarray, optimum_diff: np.ndarray | None
 ) -> list[str]:
@@ -349,6 +381,8 @@ def make_report(
             out_dir / "policies", [(a, f) for a, f in zip(agents, files) if a["algo"] != "sac"], observations
         )
     _write_training_log(out_dir / "training_curves.csv", agents)
+    if lambda_cost_figure(out_dir / "training_curves.csv", out_dir / LAMBDA_COST_FIGURE):
+        figures.append(LAMBDA_COST_FIGURE)
     for agent in agents:
         agent["path"] = (
             os.path.relpath(agent["path"])
