@@ -3,6 +3,7 @@
 Resumable: a killed run started again with the same settings continues at the next chunk.
 """
 
+import dataclasses
 import json
 
 import hydra
@@ -16,20 +17,7 @@ from gridrl.training.config import grid_from_cfg
 @hydra.main(version_base=None, config_path="../conf", config_name="make_dataset")
 @exit_on_input_error
 def main(cfg: DictConfig) -> None:
-    config = DatasetConfig(
-        n_snapshots=cfg.n_snapshots,
-        test_size=cfg.test_size,
-        seed=cfg.seed,
-        chunk_size=cfg.chunk_size,
-        n_workers=cfg.n_workers,
-        n_threads=cfg.n_threads,
-        oracle=cfg.oracle,
-        oracle_preset=cfg.oracle_preset,
-        optimum=cfg.optimum,
-        oracle_train=cfg.oracle_train,
-        store_states=cfg.store_states,
-        freq_tolerance_hz=cfg.freq_tolerance_hz,
-    )
+    config = DatasetConfig(**{f.name: cfg[f.name] for f in dataclasses.fields(DatasetConfig)})
     grid = grid_from_cfg(cfg.grid)
     print(grid.summary())
     train, test, meta = make_dataset(grid, config, out_dir=cfg.out_dir, restart=bool(cfg.restart))

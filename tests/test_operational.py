@@ -1,7 +1,7 @@
 """Operational safety of decisions: what the decider accepts, what it may execute, and that a decision
 marked feasible is feasible (converged, frequency recovered, no overflow, every unit within its limits)."""
 
-from types import SimpleNamespace
+import dataclasses
 
 import numpy as np
 import pytest
@@ -11,7 +11,7 @@ from torch import nn
 from gridrl.deploy import EnsembleDecider, Snapshot, SnapshotError, deterministic_policy, quantize_policy
 from gridrl.deploy.policy import CheckpointMismatchError, policy_from_state
 from gridrl.envs import apply_redispatch, observation_size, observation_vector
-from gridrl.grid.matpower import PMAX, PMIN
+from gridrl.grid.matpower import GEN_STATUS, PMAX, PMIN
 from gridrl.scenarios.dataset import DatasetConfig, grid_fingerprint, make_dataset
 from gridrl.scenarios.oracle import RedispatchOracle
 from gridrl.training.builders import make_actor, normalizers
@@ -102,18 +102,10 @@ def test_snapshot_with_setpoints_outside_unit_limits_is_refused(grid, data):
     row["gen_setpoint_mw"][[1, u]] = [grid.gen_p_min_mw[1], p_max + 1e-7]  # on the limits, float round-off: fine
     Snapshot.from_mapping(row).validate(grid)
     # an out-of-service unit must be at 0
-    on = grid.gen_in_service.copy()
-    on[u] = False
-    view = SimpleNamespace(
-        name=grid.name,
-        n_gen=grid.n_gen,
-        n_load=grid.n_load,
-        hvdc=grid.hvdc,
-        n_branch=grid.n_branch,
-        gen_in_service=on,
-        gen_p_min_mw=np.where(on, grid.gen_p_min_mw, 0.0),
-        gen_p_max_mw=np.where(on, grid.gen_p_max_mw, 0.0),
-    )
+    gen = grid.case.gen.copy()
+    gen[u, GEN_STATUS] = 0
+    view = dataclasses.replace(grid, case=dataclasses.replace(grid.case, gen=gen))
+    assert not view.gen_in_service[u] and view.gen_in_service.sum() == grid.gen_in_service.sum() - 1
     row = _row(data, 0)
     with pytest.raises(SnapshotError, match=rf"nonzero for out-of-service units.* rows \[{u}\]"):
         Snapshot.from_mapping(row).validate(view)

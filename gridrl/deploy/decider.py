@@ -18,6 +18,7 @@ import torch
 from gridrl.deploy.policy import CheckpointMismatchError, DeterministicPolicy, check_layout, load_policy
 from gridrl.envs import apply_redispatch, observation_size, observation_vector
 from gridrl.envs.frequency_env import ACTION_MODES, production_cost_per_h
+from gridrl.errors import InputError
 from gridrl.grid import Grid
 from gridrl.powerflow import PowerFlowInputs, PowerFlowResult
 from gridrl.scenarios.dataset import grid_fingerprint
@@ -27,7 +28,7 @@ from gridrl.scenarios.problem import LIMIT_TOLERANCE_MW, ControlProblem, complex
 ARRAY_FIELDS = ("gen_setpoint_mw", "load_p_mw", "load_q_mvar", "hvdc_p_mw")
 
 
-class SnapshotError(ValueError):
+class SnapshotError(InputError):
     """A snapshot with a missing field, a wrong shape, type or value (non-finite, outside the unit
     limits, not a branch row). The message is one line naming the field, the rows and the values."""
 
@@ -138,7 +139,7 @@ class Snapshot:
                 )
         sp, on = self.gen_setpoint_mw, grid.gen_in_service
         p_min, p_max = grid.gen_p_min_mw, grid.gen_p_max_mw
-        outside = np.flatnonzero(on & ((sp < p_min - LIMIT_TOLERANCE_MW) | (sp > p_max + LIMIT_TOLERANCE_MW)))
+        outside = np.flatnonzero(grid.units_outside_limits(sp))
         if len(outside):
             limits = np.c_[p_min[outside[:10]], p_max[outside[:10]]].round(6).tolist()
             raise SnapshotError(

@@ -89,6 +89,10 @@ def islanding_branch_mask(n_bus: int, from_bus, to_bus, in_service, active_bus=N
     return mask
 
 
+#: float round-off allowed on unit limits (MW): a setpoint this far outside [Pmin, Pmax] still counts as inside
+LIMIT_TOLERANCE_MW = 1e-6
+
+
 @dataclass(frozen=True)
 class HvdcInfeed:
     """An HVDC link feeding ``p_mw`` into AC bus row ``bus`` (modelled as a fixed injection).
@@ -299,6 +303,13 @@ class Grid:
         monitored = np.zeros(self.n_branch, dtype=bool)
         monitored[self.monitored_branches] = True
         return np.flatnonzero(self.branch_in_service & ~monitored & ~self.islanding_branches).astype(np.int64)
+
+    def units_outside_limits(self, gen_setpoint_mw: np.ndarray) -> np.ndarray:
+        """(..., n_gen) in-service units whose setpoint is outside [Pmin, Pmax] by more than
+        ``LIMIT_TOLERANCE_MW``; out-of-service units are never flagged."""
+        sp = np.asarray(gen_setpoint_mw, dtype=np.float64)
+        beyond = (sp < self.gen_p_min_mw - LIMIT_TOLERANCE_MW) | (sp > self.gen_p_max_mw + LIMIT_TOLERANCE_MW)
+        return beyond & self.gen_in_service
 
     @property
     def plant_of_gen(self) -> np.ndarray:

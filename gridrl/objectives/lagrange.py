@@ -150,7 +150,7 @@ class GradientLagrangeMultiplier(LagrangeMultiplier):
 
 
 class _SteppedMultiplier(LagrangeMultiplier):
-    """A multiplier held in a ``multiplier`` buffer and moved by :meth:`step`, not by gradient
+    """A multiplier held in a ``multiplier`` buffer, moved (if at all) by :meth:`step`, not by gradient
     (:meth:`loss` is a constant zero, so summing it with other losses is harmless)."""
 
     def __init__(self, init: float, max_value: float | None) -> None:
@@ -236,7 +236,7 @@ class PIDLagrangeMultiplier(_SteppedMultiplier):
         return f"kp={self.kp}, ki={self.ki}, kd={self.kd}, " + super().extra_repr()
 
 
-class FixedLagrangeMultiplier(LagrangeMultiplier):
+class FixedLagrangeMultiplier(_SteppedMultiplier):
     """A multiplier that never moves (plain SAC: ``lambda = 0`` whatever the costs).
 
     :meth:`loss` is a constant zero and :meth:`step` does nothing; the value is a buffer, so
@@ -247,16 +247,7 @@ class FixedLagrangeMultiplier(LagrangeMultiplier):
     """
 
     def __init__(self, value: float = 0.0) -> None:
-        super().__init__()
-        _check_non_negative("value", value)
-        self.register_buffer("fixed_value", torch.tensor(float(value)))
-
-    @property
-    def value(self) -> Tensor:
-        return self.fixed_value.clone()
-
-    def loss(self, violation: Tensor) -> Tensor:
-        return torch.zeros((), dtype=self.fixed_value.dtype, device=self.fixed_value.device)
+        super().__init__(value, max_value=None)
 
 
 class ProjectedLagrangeMultiplier(_SteppedMultiplier):

@@ -413,8 +413,6 @@ def _test_observations(problem: ControlProblem, snapshots) -> torch.Tensor:
     """(N, obs_size) observations of test snapshots (their stored post-disturbance states, else solved)."""
     post = stored_result(snapshots, "post")
     if post is None:
-        post = problem.solve(Snapshot.from_mapping(snapshots[0]).inputs()) if snapshots.batch_size[0] == 1 else None
-    if post is None:
         rows = [Snapshot.from_mapping(snapshots[i]) for i in range(snapshots.batch_size[0])]
         post = PowerFlowResult.concatenate([problem.solve(r.inputs()) for r in rows])
     return torch.as_tensor(observation_vector(problem, post), dtype=torch.float32)

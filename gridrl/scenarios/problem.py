@@ -12,10 +12,8 @@ import numpy as np
 from scipy.sparse import csr_matrix
 
 from gridrl.grid import Grid
+from gridrl.grid.model import LIMIT_TOLERANCE_MW  # noqa: F401  (re-exported: the tolerance of solved())
 from gridrl.powerflow import PowerFlowEngine, PowerFlowInputs, PowerFlowResult
-
-#: MW by which a setpoint may pass a unit limit and still count as within it (float round-off only)
-LIMIT_TOLERANCE_MW = 1e-6
 
 
 class InfeasibleDispatchError(ValueError):
@@ -169,8 +167,7 @@ class ControlProblem:
             raise ValueError(
                 f"gen_setpoint_mw has shape {np.shape(gen_setpoint_mw)}, grid {g.name!r} needs (B, {g.n_gen})"
             )
-        inside = (sp >= g.gen_p_min_mw - LIMIT_TOLERANCE_MW) & (sp <= g.gen_p_max_mw + LIMIT_TOLERANCE_MW)
-        return (inside | ~g.gen_in_service).all(axis=1)
+        return ~g.units_outside_limits(sp).any(axis=1)
 
     def solved(
         self, result: PowerFlowResult, gen_setpoint_mw: np.ndarray, overflow_count: np.ndarray | None = None

@@ -94,9 +94,8 @@ def _cache_is_current(out: Path, config: DatasetConfig, fingerprint: str | None)
     if not meta_file.is_file():
         return False
     meta = json.loads(meta_file.read_text())
-    keys = ("n_snapshots", "test_size", "seed", "oracle", "oracle_preset", "optimum", "freq_tolerance_hz")
-    made = {k: meta.get("config", {}).get(k) for k in keys}
-    wanted = {k: getattr(config, k) for k in made}
+    wanted = config.identity()  # every key that makes a dataset (not the worker or thread counts)
+    made = {k: meta.get("config", {}).get(k) for k in wanted}
     return (
         meta.get("version") == DATASET_VERSION
         and made == wanted
