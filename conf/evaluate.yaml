@@ -4,6 +4,7 @@ out: reports/${now:%Y-%m-%d_%H-%M-%S}
 ensemble: true            # add the validated ensemble of every safe agent (oracle fallback)
 max_snapshots: null       # null: the whole test split
 dataset: null             # a make_dataset folder whose test split (with oracle / optimum labels) is used instead
+policy_dtype: float32     # float16: save (and evaluate) the policies with float16 weights (large grids)
 torch_threads: 1          # decision times are reported for one thread, as in training
 hydra:
   run:

@@ -25,6 +25,7 @@ def main(cfg: DictConfig) -> None:
         ensemble=bool(cfg.ensemble),
         max_snapshots=cfg.max_snapshots,
         dataset_path=to_absolute_path(str(cfg.dataset)) if cfg.dataset else None,
+        policy_dtype=str(cfg.policy_dtype),
         command="python recipes/evaluate.py " + " ".join(sys.argv[1:]),
     )
     print((out / "report.md").read_text())

@@ -48,3 +48,26 @@ def test_report_for_two_seeds_and_plain_sac(tmp_path):
     assert len(EnsembleDecider.from_report(ControlProblem(load_grid("ieee39")), out).policies) == 2
     md = (out / "report.md").read_text()
     assert "Table II" in md and "Table III" in md and md.count("| ssac seed") >= 2
+    # float16 weights (the large grids' option): the saved files hold float16 matrices, load into the same
+    # rounded float32 numbers, the ONNX copy is smaller and matches them, and each row says what changed
+    import torch
+
+    out16 = tmp_path / "report16"
+    data16 = make_report([runs], out16, command="pytest", policy_dtype="float16")
+    assert data16["policy_dtype"] == "float16"
+    for name in ("ssac_seed1", "ssac_seed2"):
+        saved16 = torch.load(out16 / "policies" / f"{name}.pt", weights_only=True)
+        saved32 = torch.load(out / "policies" / f"{name}.pt", weights_only=True)
+        matrices = [k for k, v in saved32["actor"].items() if v.is_floating_point() and v.dim() == 2]
+        assert matrices and all(saved16["actor"][k].dtype == torch.float16 for k in matrices)
+        assert all(torch.equal(saved16["actor"][k].float(), saved32["actor"][k].half().float()) for k in matrices)
+        assert (out16 / "policies" / f"{name}.onnx").stat().st_size < 0.7 * (
+            out / "policies" / f"{name}.onnx"
+        ).stat().st_size
+    for row16, row32 in zip(data16["agents"], data["agents"]):
+        check = row16["float16_vs_float32"]
+        assert 0 < check["max_action_diff"] < 1e-2
+        changed = abs(row16["success_rate"] - row32["success_rate"]) * row32["total_cases"]
+        assert check["outcome_changes"] >= round(changed)
+    ensemble16 = EnsembleDecider.from_report(ControlProblem(load_grid("ieee39")), out16)
+    assert ensemble16.policies[0].meta["weights_dtype"] == "float16"

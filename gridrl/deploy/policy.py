@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -119,11 +120,52 @@ def quantize_policy(policy: DeterministicPolicy) -> nn.Module:
         return torch.ao.quantization.quantize_dynamic(copy.deepcopy(policy).eval(), {nn.Linear}, dtype=torch.qint8)
 
 
-def export_policy(policy: DeterministicPolicy, path: str | Path, obs_size: int, fmt: str = "export") -> Path:
+def half_weights(actor_state: dict) -> dict:
+    """A copy of an actor's state dict with every weight matrix (2-d float tensor) in float16.
+
+    Halves a policy file on large grids (activsg2000: the first layer is 9,520 x 256); biases and the
+    observation statistics stay float32. ``load_policy`` computes in float32 with the rounded weights."""
+    return {
+        k: v.to(torch.float16) if v.is_floating_point() and v.dim() == 2 else v.clone() for k, v in actor_state.items()
+    }
+
+
+def _onnx_half_initializers(path: Path, min_size: int = 1024) -> None:
+    """Store the ONNX model's float32 weights of ``min_size`` elements or more as float16, each followed
+    by a Cast back to float32: the file halves and ONNX Runtime computes in float32 with the same rounded
+    weights as a ``half_weights`` policy in PyTorch."""
+    import onnx
+    from onnx import TensorProto, helper, numpy_helper
+
+    model = onnx.load(str(path))
+    graph, casts, kept = model.graph, [], []
+    for init in graph.initializer:
+        if init.data_type == TensorProto.FLOAT and int(np.prod(init.dims)) >= min_size:
+            half = numpy_helper.from_array(numpy_helper.to_array(init).astype(np.float16), init.name + "_fp16")
+            kept.append(half)
+            casts.append(helper.make_node("Cast", [half.name], [init.name], to=TensorProto.FLOAT))
+        else:
+            kept.append(init)
+    del graph.initializer[:]
+    graph.initializer.extend(kept)
+    nodes = casts + list(graph.node)
+    del graph.node[:]
+    graph.node.extend(nodes)
+    onnx.checker.check_model(model)
+    onnx.save(model, str(path))
+
+
+def export_policy(
+    policy: DeterministicPolicy, path: str | Path, obs_size: int, fmt: str = "export", half: bool = False
+) -> Path:
     """Write ``policy`` for serving without gridrl: ``fmt="export"`` (``torch.export``, load with
     ``torch.export.load(path).module()``), ``"torchscript"`` (``torch.jit.load``) or ``"onnx"`` (input
     ``observation`` (batch, obs_size) float32, output ``action`` (batch, n_actions); for operators'
-    C++ / .NET stacks through ONNX Runtime; needs the ``deploy`` extra). Atomic."""
+    C++ / .NET stacks through ONNX Runtime; needs the ``deploy`` extra). ``half`` (ONNX only): weights
+    stored as float16, computed in float32 (for a policy whose weights are already float16-rounded, the
+    same numbers). Atomic."""
+    if half and fmt != "onnx":
+        raise ValueError(f"half=True is for fmt='onnx' only, got fmt={fmt!r}")
     path = Path(path)
     tmp = path.with_name(path.name + ".tmp")
     example = torch.zeros(2, obs_size)
@@ -148,6 +190,8 @@ def export_policy(policy: DeterministicPolicy, path: str | Path, obs_size: int, 
                 verbose=False,
             )
         program.save(str(tmp))
+        if half:
+            _onnx_half_initializers(tmp)
     else:
         raise ValueError(f"export format must be 'export', 'torchscript' or 'onnx', got {fmt!r}")
     tmp.replace(path)

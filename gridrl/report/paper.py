@@ -15,7 +15,14 @@ import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from gridrl.deploy import EnsembleDecider, Snapshot, export_policy, policy_from_state, read_policy_file
+from gridrl.deploy import (
+    EnsembleDecider,
+    Snapshot,
+    export_policy,
+    half_weights,
+    policy_from_state,
+    read_policy_file,
+)
 from gridrl.envs import observation_vector
 from gridrl.errors import InputError
 from gridrl.powerflow import PowerFlowResult
@@ -254,6 +261,7 @@ def make_report(
     command: str = "",
     save_policies: bool = True,
     dataset_path: str | Path | None = None,
+    policy_dtype: str = "float32",
 ) -> dict:
     """Evaluate every run under ``run_paths`` on its test split and write the report into ``out_dir``.
 
@@ -261,8 +269,13 @@ def make_report(
     ``dataset_path``: a dataset from ``make_dataset`` whose test split is used instead). With
     ``save_policies``, every safe agent's policy goes to ``out_dir/policies/<algo>_seed<k>.pt`` (loads
     with ``weights_only=True``; ``EnsembleDecider.from_report(problem, out_dir)`` builds the ensemble
-    from them) and ``.onnx`` (when the ``deploy`` extra is installed).
+    from them) and ``.onnx`` (when the ``deploy`` extra is installed). ``policy_dtype="float16"`` saves
+    float16 weights (``half_weights``; for activsg2000's 9,520-wide first layer) and evaluates those
+    policies throughout; each agent row then says how its decisions differ from the float32 policy's.
     """
+    if policy_dtype not in ("float32", "float16"):
+        raise InputError(f"policy_dtype: expected 'float32' or 'float16', got {policy_dtype!r}")
+    half = policy_dtype == "float16"
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     runs = find_runs(run_paths)
@@ -287,15 +300,26 @@ def make_report(
     test = test[:n]
     ref = _References(test)
 
+    observations = _test_observations(problem, test[: min(n, 64)]) if save_policies or half else None
     agents, per, policies = [], {}, []
-    for run, (path, state) in zip(runs, files):
+    for k, (run, (path, state)) in enumerate(zip(runs, files)):
         policy, meta = policy_from_state(state, path, problem)
         result_path = run / "result.json"
         trained = json.loads(result_path.read_text()) if result_path.is_file() else {}
         label = f"{meta['algo']} seed {meta['seed']}"
         env_cfg = OmegaConf.create(state["config"]).env  # the run's own action mode and reward
+        if half:
+            meta16 = {**state["meta"], "weights_dtype": "float16"}
+            state = {**state, "actor": half_weights(state["actor"]), "meta": meta16}
+            files[k] = (path, state)
+            full, policy = policy, policy_from_state(state, path, problem)[0]
+            full_solved = evaluate_policy(_PlainActor(full), grid, problem, test, env_cfg)["per_snapshot"]["solved"]
         ev = evaluate_policy(_PlainActor(policy), grid, problem, test, env_cfg)
         snap = ev.pop("per_snapshot")
+        if half:
+            with torch.no_grad():
+                gap = float((policy(observations) - full(observations)).abs().max())
+            half_check = {"max_action_diff": gap, "outcome_changes": int((snap["solved"] != full_solved).sum())}
         per[label] = snap
         timing = policy_decision_ms(policy, int(meta["obs_size"]))
         agents.append(
@@ -317,6 +341,8 @@ def make_report(
                 "train_cost_cumulative": trained.get("train_cost_cumulative"),
                 "train_frames": trained.get("train_frames"),
                 "train_seconds": trained.get("train_seconds"),
+                "peak_rss_mb": trained.get("peak_rss_mb"),
+                **({"float16_vs_float32": half_check} if half else {}),
             }
         )
         if meta["algo"] != "sac":
@@ -376,9 +402,8 @@ def make_report(
     curves = _training_curves(agents)
     figures = _figures(out_dir, agents, curves, per, oracle_diff, optimum_diff)
     if save_policies:
-        observations = _test_observations(problem, test[: min(n, 64)])
         _save_policies(
-            out_dir / "policies", [(a, f) for a, f in zip(agents, files) if a["algo"] != "sac"], observations
+            out_dir / "policies", [(a, f) for a, f in zip(agents, files) if a["algo"] != "sac"], observations, half
         )
     _write_training_log(out_dir / "training_curves.csv", agents)
     if lambda_cost_figure(out_dir / "training_curves.csv", out_dir / LAMBDA_COST_FIGURE):
@@ -396,6 +421,7 @@ def make_report(
         "hardware": hardware(),
         "command": command,
         "reference": "AC-OPF optimum" if ref.has_optimum else "oracle",
+        "policy_dtype": policy_dtype,
         "agents": agents,
         "baselines": baselines,
         "figures": figures,
@@ -418,10 +444,10 @@ def _test_observations(problem: ControlProblem, snapshots) -> torch.Tensor:
     return torch.as_tensor(observation_vector(problem, post), dtype=torch.float32)
 
 
-def _save_policies(folder: Path, agents_files: list, observations: torch.Tensor) -> None:
-    """Each agent's policy file as trained (weights, layout meta, config) and, when ONNX export is
-    available, an ``.onnx`` copy checked against the PyTorch policy in ONNX Runtime on the test
-    split's ``observations`` (to 1e-5)."""
+def _save_policies(folder: Path, agents_files: list, observations: torch.Tensor, half: bool = False) -> None:
+    """Each agent's policy file as evaluated (weights, layout meta, config) and, when ONNX export is
+    available, an ``.onnx`` copy (float16 weights with ``half``) checked against the PyTorch policy in
+    ONNX Runtime on the test split's ``observations`` (to 1e-5)."""
     folder.mkdir(parents=True, exist_ok=True)
     for agent, (path, state) in agents_files:
         name = f"{agent['algo']}_seed{agent['seed']}"
@@ -433,7 +459,7 @@ def _save_policies(folder: Path, agents_files: list, observations: torch.Tensor)
         except ImportError:
             continue
         policy, meta = policy_from_state(state, path)
-        onnx_path = export_policy(policy, folder / f"{name}.onnx", int(meta["obs_size"]), fmt="onnx")
+        onnx_path = export_policy(policy, folder / f"{name}.onnx", int(meta["obs_size"]), fmt="onnx", half=half)
         obs = observations
         served = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"]).run(
             None, {"observation": obs.numpy()}
@@ -530,11 +556,12 @@ def _markdown(report: dict, counts: dict) -> str:
         lines += [
             "## Training",
             "",
-            "| Agent | env steps | seconds | overflows met while training (cumulative cost) |",
-            "|---|---|---|---|",
+            "| Agent | env steps | seconds | peak memory (MB) | overflows met while training (cumulative cost) |",
+            "|---|---|---|---|---|",
         ]
         lines += [
-            f"| {a['label']} | {a['train_frames']} | {a['train_seconds']:.0f} | {a['train_cost_cumulative']:.0f} |"
+            f"| {a['label']} | {a['train_frames']} | {a['train_seconds']:.0f} | "
+            f"{_fmt(a.get('peak_rss_mb'), digits=0)} | {a['train_cost_cumulative']:.0f} |"
             for a in train
         ]
         by_algo: dict[str, list[float]] = {}
@@ -546,6 +573,21 @@ def _markdown(report: dict, counts: dict) -> str:
             + "; ".join(
                 f"{algo} {np.mean(v):.0f} (min {np.min(v):.0f}, max {np.max(v):.0f}, {len(v)} seeds)"
                 for algo, v in by_algo.items()
+            ),
+            "",
+        ]
+        if "ssac" in by_algo and "sac" in by_algo:
+            ratio = np.mean(by_algo["ssac"]) / max(np.mean(by_algo["sac"]), 1e-9)
+            lines += [f"SSAC's mean cumulative training cost is {ratio:.2f} of plain SAC's.", ""]
+    halves = [a for a in report["agents"] if "float16_vs_float32" in a]
+    if halves:
+        lines += [
+            "Policies saved and evaluated with float16 weights (computed in float32); against the float32 "
+            "policies: "
+            + "; ".join(
+                f"{a['label']} max action difference {a['float16_vs_float32']['max_action_diff']:.1e}, "
+                f"{a['float16_vs_float32']['outcome_changes']} of {a['total_cases']} outcomes changed"
+                for a in halves
             ),
             "",
         ]
