@@ -14,6 +14,7 @@ from gridrl.scenarios.dataset import grid_fingerprint
 from gridrl.scenarios.problem import ControlProblem
 from gridrl.training.builders import make_actor
 from gridrl.training.checkpoint import POLICY_FILE, CheckpointMismatchError, check_layout, read_checkpoint
+from gridrl.training.projection import ObservationProjection
 
 
 class DeterministicPolicy(nn.Module):
@@ -47,9 +48,12 @@ class DeterministicPolicy(nn.Module):
 
 
 def deterministic_policy(actor, n_actions: int) -> DeterministicPolicy:
-    """Wrap the MLP of a ``make_actor`` policy (``ProbabilisticActor`` -> ``TensorDictModule`` -> Sequential)."""
-    mlp = actor.module[0].module[0]
-    return DeterministicPolicy(mlp, n_actions).eval()
+    """Wrap the MLP of a ``make_actor`` policy (``ProbabilisticActor`` -> ``TensorDictModule`` -> Sequential),
+    with its observation projection in front when it has one."""
+    layers = actor.module[0].module[:-1]  # without the NormalParamExtractor
+    mlp = layers[0] if len(layers) == 1 else layers
+    obs_size = layers[0].obs_mean.numel() if isinstance(layers[0], ObservationProjection) else None
+    return DeterministicPolicy(mlp, n_actions, obs_size=obs_size).eval()
 
 
 def read_policy_file(path: str | Path) -> tuple[Path, dict]:
@@ -84,7 +88,11 @@ def policy_from_state(
             target=f"grid {grid.name!r}",
         )
     actor = make_actor(
-        int(meta["obs_size"]), int(meta["n_actions"]), list(algo["hidden"]), algo.get("activation", "relu")
+        int(meta["obs_size"]),
+        int(meta["n_actions"]),
+        list(algo["hidden"]),
+        algo.get("activation", "relu"),
+        projection=int(algo.get("observation_projection") or 0),
     )
     actor.load_state_dict(actor_state)
     meta["path"] = str(path)

@@ -15,6 +15,7 @@ from torchrl.objectives import SoftUpdate
 
 from gridrl.envs import FrequencyControlEnv, make_env
 from gridrl.objectives import SACLagrangianLoss
+from gridrl.training.projection import ObservationProjection
 
 ACTIVATIONS = {"relu": nn.ReLU, "tanh": nn.Tanh, "elu": nn.ELU}
 
@@ -86,20 +87,7 @@ class PolicyAverage:
         torch._foreach_lerp_(self._average, self._live, 1.0 - self.decay)
 
 
-def make_actor(obs_size: int, n_actions: int, hidden: list[int], activation: str = "relu") -> ProbabilisticActor:
-    """Tanh-Gaussian policy on ``observation``; actions in [-1, 1]^n_actions."""
-    net = nn.Sequential(
-        NormalizedMLP(
-            MLP(
-                in_features=obs_size,
-                out_features=2 * n_actions,
-                num_cells=list(hidden),
-                activation_class=ACTIVATIONS[activation],
-            ),
-            obs_size,
-        ),
-        NormalParamExtractor(scale_mapping="biased_softplus_1.0", scale_lb=1e-4),
-    )
+def _tanh_gaussian(net: nn.Module) -> ProbabilisticActor:
     module = TensorDictModule(net, in_keys=["observation"], out_keys=["loc", "scale"])
     return ProbabilisticActor(
         module,
@@ -110,6 +98,30 @@ def make_actor(obs_size: int, n_actions: int, hidden: list[int], activation: str
         return_log_prob=False,
         default_interaction_type="random",
     )
+
+
+def make_actor(
+    obs_size: int, n_actions: int, hidden: list[int], activation: str = "relu", projection: int = 0
+) -> ProbabilisticActor:
+    """Tanh-Gaussian policy on ``observation``; actions in [-1, 1]^n_actions. ``projection`` > 0: the
+    observation first passes a frozen ``ObservationProjection`` to that many features (its buffers come
+    with the state dict)."""
+    width = projection or obs_size
+    layers = [
+        NormalizedMLP(
+            MLP(
+                in_features=width,
+                out_features=2 * n_actions,
+                num_cells=list(hidden),
+                activation_class=ACTIVATIONS[activation],
+            ),
+            width,
+        ),
+        NormalParamExtractor(scale_mapping="biased_softplus_1.0", scale_lb=1e-4),
+    ]
+    if projection:
+        layers.insert(0, ObservationProjection(obs_size, projection))
+    return _tanh_gaussian(nn.Sequential(*layers))
 
 
 def make_qvalue(
@@ -130,14 +142,24 @@ def make_value(obs_size: int, hidden: list[int], activation: str = "relu") -> Va
 
 
 def make_loss(
-    algo, obs_size: int, n_actions: int, horizon: int, obs_stats: tuple[torch.Tensor, torch.Tensor] | None = None
+    algo,
+    obs_size: int,
+    n_actions: int,
+    horizon: int,
+    obs_stats: tuple[torch.Tensor, torch.Tensor] | None = None,
+    projection: ObservationProjection | None = None,
 ):
     """Actor, ``SACLagrangianLoss`` (lambda frozen at 0 for plain SAC) and its ``SoftUpdate``.
 
     obs_stats: (mean, std) that every network standardises its observation with (set before the
-    loss copies the networks into its functional parameters, targets included).
+    loss copies the networks into its functional parameters, targets included). projection: the
+    loss's networks learn on projected observations (what the replay buffer then holds, with
+    ``obs_stats`` of the projected features); the returned actor is the projection followed by the
+    loss's actor, sharing its parameters, so that it reads full observations.
     """
     hidden, act = list(algo.hidden), algo.activation
+    if projection is not None:
+        obs_size = projection.n_components
     actor = make_actor(obs_size, n_actions, hidden, act)
     qvalue = make_qvalue(obs_size, n_actions, hidden, act)
     cost_qvalue = make_qvalue(obs_size, n_actions, hidden, act, out_key="state_action_cost_value")
@@ -173,6 +195,8 @@ def make_loss(
     )
     loss.make_value_estimator(gamma=float(algo.gamma))
     updater = SoftUpdate(loss, tau=float(algo.tau))
+    if projection is not None:
+        actor = _tanh_gaussian(nn.Sequential(projection, *actor.module[0].module))
     return actor, loss, updater
 
 

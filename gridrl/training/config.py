@@ -87,6 +87,8 @@ def validate_config(cfg: DictConfig) -> None:
         check_integer(cfg, key, low=1)
     check_integer(cfg, "collector.init_random_frames", low=0)
     check_integer(cfg, "algo.normalize_observation", low=0)
+    if OmegaConf.select(cfg, "algo.observation_projection") is not None:
+        check_integer(cfg, "algo.observation_projection", low=0)
     if cfg.buffer.size < cfg.optim.batch_size:
         raise ConfigError(
             f"config buffer.size={cfg.buffer.size}: smaller than optim.batch_size={cfg.optim.batch_size}, "

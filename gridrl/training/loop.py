@@ -41,6 +41,7 @@ from gridrl.training.checkpoint import (
 )
 from gridrl.training.config import annealed_lr, grid_from_cfg, validate_config
 from gridrl.training.evaluation import decision_time_ms, evaluate_policy, hardware
+from gridrl.training.projection import ObservationProjection, fit_projection
 
 LOG_FIELDS = (
     "frames",
@@ -122,6 +123,7 @@ class Learner:
     target_updater: object
     optim: torch.optim.Optimizer
     average: PolicyAverage | None
+    projection: ObservationProjection | None = None  # applied to transitions entering the replay buffer
 
     @property
     def policy(self) -> torch.nn.Module:
@@ -146,6 +148,7 @@ class Learner:
             "loss": self.loss.state_dict(),
             "optim": self.optim.state_dict(),
             "policy_average": self.average.actor.state_dict() if self.average is not None else None,
+            "projection": self.projection.state_dict() if self.projection is not None else None,
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -154,11 +157,15 @@ class Learner:
         self.target_updater.init_ = True
         if self.average is not None and state.get("policy_average") is not None:
             self.average.actor.load_state_dict(state["policy_average"])
+        if self.projection is not None and state.get("projection") is not None:
+            self.projection.load_state_dict(state["projection"])
 
 
-def make_learner(cfg: DictConfig, obs_size: int, n_actions: int, obs_stats) -> Learner:
+def make_learner(
+    cfg: DictConfig, obs_size: int, n_actions: int, obs_stats, projection: ObservationProjection | None = None
+) -> Learner:
     actor, loss, target_updater = make_loss(
-        cfg.algo, obs_size, n_actions, horizon=int(cfg.env.max_steps), obs_stats=obs_stats
+        cfg.algo, obs_size, n_actions, horizon=int(cfg.env.max_steps), obs_stats=obs_stats, projection=projection
     )
     decay = float(cfg.algo.get("policy_average_decay") or 0.0)
     return Learner(
@@ -167,6 +174,7 @@ def make_learner(cfg: DictConfig, obs_size: int, n_actions: int, obs_stats) -> L
         target_updater,
         torch.optim.Adam(loss.optimizer_param_groups(), lr=float(cfg.optim.lr)),
         PolicyAverage(actor, decay) if decay > 0 else None,
+        projection,
     )
 
 
@@ -198,10 +206,15 @@ class Progress:
     train_cost: float = 0.0
     dropped: int = 0
 
-    def collect(self, batch: TensorDict, buffer, loss, cost_estimate: str) -> int:
-        """Put the finite transitions of ``batch`` into ``buffer``; returns the batch's env steps."""
+    def collect(self, batch: TensorDict, buffer, loss, cost_estimate: str, projection=None) -> int:
+        """Put the finite transitions of ``batch`` into ``buffer`` (both observations through ``projection``
+        when given); returns the batch's env steps."""
         batch = batch.reshape(-1)
         transitions = batch.select(*TRANSITION_KEYS)
+        if projection is not None:
+            with torch.no_grad():
+                for key in ("observation", ("next", "observation")):
+                    transitions.set(key, projection(transitions.get(key)))
         finite = torch.ones(transitions.batch_size[0], dtype=torch.bool)
         for value in transitions.values(True, True):
             if value.is_floating_point():
@@ -302,12 +315,16 @@ def make_setup(cfg: DictConfig) -> Setup:
     env_fn = partial(make_train_env, grid, problem, cfg.env, dataset=train_data, seed=int(cfg.seed))
     probe_env = env_fn()
     obs_size, n_actions = probe_env.base_env.observation_size(), probe_env.base_env.n_actions
-    n_stats = int(cfg.algo.normalize_observation)
-    obs_stats = (
-        observation_statistics(initial_observations(probe_env, n_stats, seed=int(cfg.seed) + 1_000_003))
-        if n_stats
-        else None
-    )
+    n_stats, n_components = int(cfg.algo.normalize_observation), int(cfg.algo.get("observation_projection") or 0)
+    sample = max(n_stats, 2 * n_components)
+    reset_obs = initial_observations(probe_env, sample, seed=int(cfg.seed) + 1_000_003) if sample else None
+    projection = None
+    if n_components:
+        projection, explained = fit_projection(reset_obs, n_components)
+        print(f"observation projection: {obs_size} -> {n_components} features, {100 * explained:.3f} % of the variance")
+        with torch.no_grad():
+            reset_obs = projection(reset_obs)
+    obs_stats = observation_statistics(reset_obs) if n_stats else None
     config = OmegaConf.to_container(cfg, resolve=True)
     config["grid"]["case"] = str(grid.case_path)  # absolute: the run can be re-read from any folder
     meta = {
@@ -324,7 +341,7 @@ def make_setup(cfg: DictConfig) -> Setup:
         problem,
         test,
         env_fn,
-        make_learner(cfg, obs_size, n_actions, obs_stats),
+        make_learner(cfg, obs_size, n_actions, obs_stats, projection),
         make_replay_buffer(cfg.buffer, cfg.optim.batch_size),
         meta,
         config,
@@ -382,7 +399,7 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
     )
     last: dict = {}
     for batch in collector:
-        bar.update(progress.collect(batch, buffer, learner.loss, cfg.algo.cost_estimate))
+        bar.update(progress.collect(batch, buffer, learner.loss, cfg.algo.cost_estimate, learner.projection))
         if len(buffer) >= int(cfg.optim.batch_size) and progress.frames >= int(cfg.collector.init_random_frames):
             learner.optim.param_groups[0]["lr"] = annealed_lr(cfg, progress.frames, time.perf_counter() - start)
             for _ in range(max(1, int(round(float(cfg.optim.utd_ratio) * batch.numel())))):

@@ -1,0 +1,48 @@
+"""The observation projection of large grids: the fitted basis, and a training run that learns on it."""
+
+import pytest
+import torch
+
+from gridrl.deploy import load_policy
+from gridrl.envs import observation_size
+from gridrl.errors import InputError
+from gridrl.grid import load_grid
+from gridrl.training.loop import read_checkpoint, train
+from gridrl.training.projection import fit_projection
+from tests.conftest import train_cfg
+
+
+def test_projection_keeps_a_low_rank_sample_and_has_an_orthonormal_basis():
+    gen = torch.Generator().manual_seed(0)
+    scale = torch.rand(50, generator=gen) * 10 + 0.5
+    rank5 = (torch.randn(400, 5, generator=gen) @ torch.randn(5, 50, generator=gen)) * scale + 3.0
+    projection, explained = fit_projection(rank5, 5)
+    assert explained == pytest.approx(1.0, abs=1e-5)  # float32 eigh
+    assert torch.allclose(projection.basis.T @ projection.basis, torch.eye(5), atol=1e-5)
+    # the kept components reproduce the standardised observations
+    z = (rank5 - projection.obs_mean) / projection.obs_std
+    assert torch.allclose(projection(rank5) @ projection.basis.T, z, atol=1e-3)
+    noisy = rank5 + 0.01 * torch.randn(400, 50, generator=gen)
+    _, explained3 = fit_projection(noisy, 3)
+    assert 0.3 < explained3 < 0.99  # 3 of 5 strong directions
+    with pytest.raises(InputError, match="algo.observation_projection=50"):
+        fit_projection(rank5, 50)
+
+
+def test_training_on_projected_observations_deploys_on_full_ones(tmp_path):
+    run = tmp_path / "run"
+    result = train(train_cfg(tmp_path, "algo.observation_projection=24"), run)
+    assert result["train_frames"] >= 2048 and 0.0 <= result["success_rate"] <= 1.0
+    n_obs = observation_size(load_grid("ieee39"))
+    checkpoint = read_checkpoint(run / "checkpoint.pt")
+    stored = checkpoint["buffer"]["data"]["observation"]
+    assert stored.shape[1] == 24 and checkpoint["learner"]["projection"]["basis"].shape == (n_obs, 24)
+    # the deployed policy reads the full observation through the run's projection
+    policy, meta = load_policy(run)
+    assert policy.obs_size == meta["obs_size"] == n_obs
+    fitted = checkpoint["learner"]["projection"]
+    obs = torch.randn(8, n_obs)
+    with torch.no_grad():
+        action, projected = policy(obs), policy.mlp[0](obs)
+    assert torch.allclose(projected, ((obs - fitted["obs_mean"]) / fitted["obs_std"]) @ fitted["basis"])
+    assert action.shape == (8, meta["n_actions"]) and bool(torch.isfinite(action).all())
