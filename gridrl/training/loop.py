@@ -317,7 +317,10 @@ def make_setup(cfg: DictConfig) -> Setup:
     obs_size, n_actions = probe_env.base_env.observation_size(), probe_env.base_env.n_actions
     n_stats, n_components = int(cfg.algo.normalize_observation), int(cfg.algo.get("observation_projection") or 0)
     sample = max(n_stats, 2 * n_components)
-    reset_obs = initial_observations(probe_env, sample, seed=int(cfg.seed) + 1_000_003) if sample else None
+    # with a projection, every seed fits it on the same reset states: an ensemble of the seeds' policies then
+    # shares one projection, computed once per decision (gridrl.deploy.EnsembleDecider)
+    sample_seed = 1_000_003 + (0 if n_components else int(cfg.seed))
+    reset_obs = initial_observations(probe_env, sample, seed=sample_seed) if sample else None
     projection = None
     if n_components:
         projection, explained = fit_projection(reset_obs, n_components)
