@@ -6,7 +6,7 @@ from pathlib import Path
 import pytest
 
 PACKAGE = Path(__file__).resolve().parents[1] / "gridrl"
-LAYERS = ["errors", "grid", "powerflow", "scenarios", "envs", "objectives", "training", "deploy", "report"]
+LAYERS = ["errors", "grid", "powerflow", "scenarios", "envs", "objectives", "training", "deploy", "report", "verify"]
 MODULES = {"errors"}  # layer 0 is one module (gridrl/errors.py), the rest are folders
 
 

@@ -46,3 +46,29 @@ def test_training_on_projected_observations_deploys_on_full_ones(tmp_path):
         action, projected = policy(obs), policy.mlp[0](obs)
     assert torch.allclose(projected, ((obs - fitted["obs_mean"]) / fitted["obs_std"]) @ fitted["basis"])
     assert action.shape == (8, meta["n_actions"]) and bool(torch.isfinite(action).all())
+
+
+def test_ensemble_computes_a_shared_projection_once(problem):
+    from gridrl.deploy import EnsembleDecider, deterministic_policy
+    from gridrl.training.builders import make_actor
+
+    n_obs, n_act = observation_size(problem.grid), problem.grid.n_plant + len(problem.grid.controllable_loads)
+    gen = torch.Generator().manual_seed(0)
+    shared, other = (torch.linalg.qr(torch.randn(n_obs, 8, generator=gen))[0] for _ in range(2))
+    policies = []
+    for seed, basis in enumerate((shared, shared, other)):
+        torch.manual_seed(seed)
+        policy = deterministic_policy(make_actor(n_obs, n_act, [16], projection=8), n_act)
+        policy.projection.basis.copy_(basis)
+        policies.append(policy)
+    decider = EnsembleDecider(problem, policies, fallback="benchmark")
+    assert decider._projection_of == [0, 0, 2]
+    calls = []
+    for policy in policies:
+        policy.projection.register_forward_hook(lambda module, args, out: calls.append(module))
+    obs = torch.randn(1, n_obs)
+    with torch.no_grad():
+        proposals = decider._propose(obs)
+        assert len(calls) == 2 and calls[0] is policies[0].projection and calls[1] is policies[2].projection
+        for policy, proposal in zip(policies, proposals):
+            assert torch.allclose(policy(obs), proposal, atol=1e-6)

@@ -28,6 +28,27 @@ from gridrl.scenarios.problem import LIMIT_TOLERANCE_MW, ControlProblem, complex
 ARRAY_FIELDS = ("gen_setpoint_mw", "load_p_mw", "load_q_mvar", "hvdc_p_mw")
 
 
+def _shared_projections(policies: Sequence) -> list[int | None]:
+    """For each policy, the index of the first policy whose observation projection equals its own (the seeds
+    of a large-grid preset fit theirs on the same reset states), or None for a policy without one."""
+    out: list[int | None] = []
+    for i, policy in enumerate(policies):
+        mine = getattr(policy, "projection", None)
+        if mine is None:
+            out.append(None)
+            continue
+        state = mine.state_dict()
+        out.append(
+            next(
+                j
+                for j in range(i + 1)
+                if (theirs := getattr(policies[j], "projection", None)) is not None
+                and all(torch.equal(v, theirs.state_dict()[k]) for k, v in state.items())
+            )
+        )
+    return out
+
+
 class SnapshotError(InputError):
     """A snapshot with a missing field, a wrong shape, type or value (non-finite, outside the unit
     limits, not a branch row). The message is one line naming the field, the rows and the values."""
@@ -242,6 +263,7 @@ class EnsembleDecider:
         self.oracle = oracle if oracle is not None or fallback != "oracle" else RedispatchOracle(problem)
         self.n_actions = self.grid.n_plant + len(self.grid.controllable_loads)
         self._check_policies()
+        self._projection_of = _shared_projections(self.policies)
         # how each agent's action maps to setpoints (its training env's action_mode; eq. 18 by default)
         self._action_modes = np.array(
             [(getattr(p, "meta", None) or {}).get("action_mode", "reserve_share") for p in self.policies]
@@ -309,6 +331,19 @@ class EnsembleDecider:
             raise FileNotFoundError(f"{report_dir}/policies: no saved policies (*.pt) in it")
         return cls.from_runs(problem, paths, **kwargs)
 
+    def _propose(self, obs: torch.Tensor) -> list[torch.Tensor]:
+        """Every policy's action on ``obs``; a projection that several policies share is computed once."""
+        features: dict[int, torch.Tensor] = {}
+        actions = []
+        for policy, first in zip(self.policies, self._projection_of):
+            if first is None:
+                actions.append(torch.as_tensor(policy(obs)))
+                continue
+            if first not in features:
+                features[first] = self.policies[first].projection(obs)
+            actions.append(policy.act_on_features(features[first]))
+        return actions
+
     def _feasible(self, res: PowerFlowResult, gen_setpoint_mw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         count = self.problem.overflow_count(res)
         ok = self.problem.solved(res, gen_setpoint_mw, count)
@@ -341,7 +376,7 @@ class EnsembleDecider:
             raise SnapshotError("the snapshot's own power flow does not converge: no state to decide from")
         obs = torch.as_tensor(observation_vector(self.problem, post), dtype=torch.float32)
         t1 = time.perf_counter()
-        raw = np.concatenate([torch.as_tensor(p(obs)).cpu().numpy().reshape(1, -1) for p in self.policies])
+        raw = np.concatenate([a.cpu().numpy().reshape(1, -1) for a in self._propose(obs)])
         raw = raw.astype(np.float64)
         t2 = time.perf_counter()
         n = len(self.policies)

@@ -46,6 +46,16 @@ class DeterministicPolicy(nn.Module):
     def forward(self, observation: torch.Tensor) -> torch.Tensor:
         return torch.tanh(self.mlp(observation)[..., : self.n_actions])
 
+    @property
+    def projection(self) -> ObservationProjection | None:
+        """The frozen observation projection in front of the MLP (large-grid presets), else None."""
+        first = self.mlp[0] if isinstance(self.mlp, nn.Sequential) else None
+        return first if isinstance(first, ObservationProjection) else None
+
+    def act_on_features(self, features: torch.Tensor) -> torch.Tensor:
+        """The action from already projected (B, n_components) features: ``forward`` without the projection."""
+        return torch.tanh(self.mlp[1:](features)[..., : self.n_actions])
+
 
 def deterministic_policy(actor, n_actions: int) -> DeterministicPolicy:
     """Wrap the MLP of a ``make_actor`` policy (``ProbabilisticActor`` -> ``TensorDictModule`` -> Sequential),
