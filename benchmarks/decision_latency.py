@@ -10,6 +10,10 @@ proposals, ranking; "(+ state PF)" also solves the snapshot's own post-disturban
 (when the caller does not pass it in). A fallback's time is left out (the decision's own
 ``timings_ms`` up to validation are summed): the oracle's time is in the evaluation report.
 Peer in the same run: one raw lightsim2grid ``ac_pf`` of the grid.
+
+``--report docs/results/<grid> --dataset data/datasets/<test split>`` times the trained ensemble instead:
+``EnsembleDecider.from_report`` on the report's saved policies, deciding the split's test snapshots (their
+stored post-disturbance states passed in), p50 / p99 of observation + policies + validation.
 """
 
 import argparse
@@ -41,8 +45,13 @@ def main() -> None:
     parser.add_argument("--grids", default="ieee39,ieee118,activsg2000")
     parser.add_argument("--repeats", type=int, default=200)
     parser.add_argument("--snapshots", type=int, default=8)
+    parser.add_argument("--report", default=None, help="a report folder with saved policies (trained ensemble)")
+    parser.add_argument("--dataset", default=None, help="with --report: the dataset whose test snapshots to decide")
     args = parser.parse_args()
     torch.set_num_threads(1)
+    if args.report:
+        trained_ensemble(args)
+        return
     print("torch threads: 1 unless said; milliseconds, p50 / p99")
     print(
         "| grid | network | policy alone | policy alone, 2 threads | policy alone, int8 | ensemble of 5 + validation "
@@ -97,6 +106,33 @@ def main() -> None:
                 f"{with_pf[0]:.2f} / {with_pf[1]:.2f} | {raw[0]:.3f} / {raw[1]:.3f} |",
                 flush=True,
             )
+
+
+def trained_ensemble(args) -> None:
+    import json
+    from pathlib import Path
+
+    from gridrl.scenarios.dataset import load_dataset, stored_result
+
+    report = json.loads(Path(args.report, "report.json").read_text())
+    problem = ControlProblem(load_grid(report["grid"]), freq_tolerance_hz=report["freq_tolerance_hz"])
+    decider = EnsembleDecider.from_report(problem, args.report, fallback="oracle")
+    test = load_dataset(args.dataset)[1]
+    n = min(args.repeats, test.batch_size[0])
+    times, sources = [], {}
+    for i in range(n + 5):
+        row = test[i % n]
+        d = decider.decide(Snapshot.from_mapping(row), post=stored_result(row, "post"))
+        t = d.timings_ms
+        if i >= 5:
+            times.append(t["observation"] + t["policies"] + t["validation"])
+            kind = d.source.split()[0]
+            sources[kind] = sources.get(kind, 0) + 1
+    p50, p99 = percentiles(times)
+    print(
+        f"{report['grid']}: trained ensemble of {len(decider.policies)} ({args.report}), {n} test snapshots: "
+        f"observation + policies + validation p50 {p50:.2f} / p99 {p99:.2f} ms; decisions by source {sources}"
+    )
 
 
 if __name__ == "__main__":

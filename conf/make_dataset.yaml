@@ -1,4 +1,5 @@
 # python recipes/make_dataset.py grid=activsg2000 n_snapshots=140000 test_size=20000 n_workers=2 seed=0
+# python recipes/make_dataset.py executor=ray n_workers=32 ...   (on the Ray cluster at $RAY_ADDRESS)
 # A killed run started again with the same settings continues at the next chunk (finished chunks wait
 # in ${out_dir}.work); with other settings it is refused, unless restart=true.
 defaults:
@@ -11,6 +12,9 @@ seed: 0
 chunk_size: 256
 n_workers: 1              # processes; the dataset does not depend on them
 n_threads: 1              # power-flow threads per process; nor on them
+executor: local           # local (n_workers processes here) | ray (n_workers Ray actors; the same dataset)
+ray_address: null         # executor=ray: the cluster (host:port, ray://host:port, auto); null: $RAY_ADDRESS, else a
+                          # local Ray cluster started for the run
 oracle: true              # label the test split with the re-dispatch oracle
 oracle_preset: fast       # fast (the oracle's default) or near_optimal (closer to the AC optimum, ~3x the time)
 optimum: false            # label the test split with the AC-OPF optimum (gridrl.scenarios.optimum)

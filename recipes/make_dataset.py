@@ -1,6 +1,7 @@
 """Generate a labelled snapshot dataset: ``python recipes/make_dataset.py grid=ieee39 n_snapshots=... seed=...``.
 
-Resumable: a killed run started again with the same settings continues at the next chunk.
+Resumable: a killed run started again with the same settings continues at the next chunk. ``executor=ray``
+solves the chunks on Ray actors (the cluster at ``ray_address``, else ``$RAY_ADDRESS``, else a local one).
 """
 
 import dataclasses
@@ -20,7 +21,14 @@ def main(cfg: DictConfig) -> None:
     config = DatasetConfig(**{f.name: cfg[f.name] for f in dataclasses.fields(DatasetConfig)})
     grid = grid_from_cfg(cfg.grid)
     print(grid.summary())
-    train, test, meta = make_dataset(grid, config, out_dir=cfg.out_dir, restart=bool(cfg.restart))
+    train, test, meta = make_dataset(
+        grid,
+        config,
+        out_dir=cfg.out_dir,
+        restart=bool(cfg.restart),
+        executor=cfg.executor,
+        ray_address=cfg.ray_address,
+    )
     timing = meta["timing"]
     print(
         f"wrote {cfg.out_dir}: {meta['n_train']} train / {meta['n_test']} test snapshots "

@@ -26,6 +26,7 @@ import dataclasses
 import hashlib
 import json
 import logging
+import multiprocessing
 import os
 import shutil
 import time
@@ -74,6 +75,9 @@ TIMING_LEAVES = (("oracle", "solve_ms"), ("optimum", "solve_ms"))
 ORACLE_PRESETS = ("fast", "near_optimal")
 #: config keys that do not change a dataset (so a run may resume another's chunks with other values)
 RUN_ONLY_KEYS = ("n_workers", "n_threads")
+#: where the chunks are solved (``make_dataset(executor=)``): processes on this machine, or Ray actors
+#: (``gridrl.scenarios.executors``); neither changes the dataset
+EXECUTORS = ("local", "ray")
 
 
 class DatasetConfigError(InputError):
@@ -443,9 +447,13 @@ def _solve_chunks(
     progress: bool,
     done_rows: int = 0,
     optimum=None,
+    executor: str = "local",
+    ray_address: str | None = None,
 ) -> tuple[dict[int, dict[str, Arrays]], dict[int, dict]]:
-    """Run the chunks ``todo``, on ``config.n_workers`` processes (in this one when 1). Returns the
-    in-memory parts (empty with a work folder) and the stats, by chunk index."""
+    """Run the chunks ``todo``, on ``config.n_workers`` processes (in this one when 1), or with
+    ``executor="ray"`` on as many Ray actors (``gridrl.scenarios.executors``; their chunks are written
+    to the work folder here). Returns the in-memory parts (empty with a work folder) and the stats, by
+    chunk index."""
     seeds = np.random.SeedSequence(config.seed).spawn(len(chunk_plan(config)))
     # the chunks with the expensive labels first, so that no worker is left with one at the end
     order = sorted(todo, key=lambda c: (c.label_from == c.size, c.index))
@@ -467,13 +475,32 @@ def _solve_chunks(
 
     work = None if work_dir is None else str(work_dir)
     try:
-        if tasks and (config.n_workers == 1 or len(tasks) == 1):
+        if tasks and executor == "ray":
+            from gridrl.scenarios.executors import run_chunks_on_ray
+
+            chunks = {c.index: c for c in todo}
+
+            def write_and_collect(result) -> None:
+                index, chunk_parts, chunk_stats = result
+                if work_dir is not None:
+                    _write_chunk(work_dir, chunks[index], chunk_parts, chunk_stats)
+                    chunk_parts = None
+                collect((index, chunk_parts, chunk_stats))
+
+            run_chunks_on_ray(
+                grid, config, tasks, write_and_collect, ray_address, "dataset config ray_address", DatasetConfigError
+            )
+        elif tasks and (config.n_workers == 1 or len(tasks) == 1):
             _init_worker(grid, config, work, problem, optimum=optimum)
             for task in tasks:
                 collect(_run_chunk(task))
         elif tasks:
+            # fork even where another library (TorchRL's multi-process collectors) made spawn the default
             with ProcessPoolExecutor(
-                min(config.n_workers, len(tasks)), initializer=_init_worker, initargs=(grid, config, work, None, True)
+                min(config.n_workers, len(tasks)),
+                mp_context=multiprocessing.get_context("fork"),
+                initializer=_init_worker,
+                initargs=(grid, config, work, None, True),
             ) as pool:
                 futures = [pool.submit(_run_chunk, task) for task in tasks]
                 pending = set(futures)
@@ -652,15 +679,27 @@ def make_dataset(
     out_dir: str | Path | None = None,
     progress: bool = True,
     restart: bool = False,
+    executor: str = "local",
+    ray_address: str | None = None,
 ) -> tuple[TensorDict, TensorDict, dict]:
     """Generate, split (the first ``n - test_size`` train, the rest test) and optionally save.
 
     With ``out_dir`` the run is resumable (see the module docstring; ``restart``: discard an unfinished
     work folder made by another grid or config instead of refusing it) and the returned splits are the
-    saved memmaps. Returns (train, test, meta). ``meta`` holds the grid fingerprint, limits, the labels
-    of each split and generation figures.
+    saved memmaps. ``executor`` (``EXECUTORS``): "local" (``config.n_workers`` processes here) or "ray"
+    (as many Ray actors on the cluster at ``ray_address``, else ``RAY_ADDRESS``, else a local cluster
+    started for the run); the same dataset either way. Returns (train, test, meta). ``meta`` holds the
+    grid fingerprint, limits, the labels of each split and generation figures.
     """
     start = time.perf_counter()
+    if executor not in EXECUTORS:
+        raise DatasetConfigError(f"dataset config executor={executor!r}: must be one of {list(EXECUTORS)}")
+    if executor == "ray":  # refused before any work: no ray installed, or an address that does not answer
+        from gridrl.scenarios.executors import check_ray
+
+        ray_address = check_ray(
+            ray_address, "dataset config ray_address", DatasetConfigError, "dataset config executor='ray'"
+        )
     problem = ControlProblem(grid, n_threads=config.n_threads, freq_tolerance_hz=config.freq_tolerance_hz)
     optimum = make_optimum(problem) if config.optimum else None  # refused before any work when missing
     fingerprint = grid_fingerprint(problem)
@@ -668,7 +707,9 @@ def make_dataset(
     manifest = {"version": DATASET_VERSION, "grid": grid.name, "fingerprint": fingerprint, "config": config.identity()}
     done: set[int] = set()
     if out_dir is None:
-        parts, stats = _solve_chunks(grid, config, plan, None, problem, progress, optimum=optimum)
+        parts, stats = _solve_chunks(
+            grid, config, plan, None, problem, progress, optimum=optimum, executor=executor, ray_address=ray_address
+        )
         train, test = _assemble(config, lambda c: parts[c.index], None)
     else:
         out_dir = Path(out_dir)
@@ -676,7 +717,9 @@ def make_dataset(
         done = _open_work_dir(work_dir, manifest, plan, restart)
         todo = [c for c in plan if c.index not in done]
         done_rows = sum(c.size for c in plan if c.index in done)
-        _, stats = _solve_chunks(grid, config, todo, work_dir, problem, progress, done_rows, optimum)
+        _, stats = _solve_chunks(
+            grid, config, todo, work_dir, problem, progress, done_rows, optimum, executor, ray_address
+        )
         stats.update({c.index: _read_chunk(work_dir, c)[1] for c in plan if c.index in done})
     elapsed = time.perf_counter() - start
     n_train = config.n_snapshots - config.test_size

@@ -3,13 +3,16 @@
 from __future__ import annotations
 
 import copy
+import logging
+import os
+from dataclasses import dataclass
 
+import numpy as np
 import torch
 from tensordict.nn import NormalParamExtractor, TensorDictModule
 from torch import nn
 from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
-from torchrl.envs import EnvCreator
 from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.objectives import SoftUpdate
 
@@ -214,14 +217,55 @@ def make_train_env(grid, problem, env_cfg, dataset=None, seed: int = 0):
     return make_env(base, reward=dict(env_cfg.reward))
 
 
-def make_collector(
-    env_fn, policy, collector_cfg, total_frames: int, init_random_frames: int, snapshot_state: dict | None = None
-):
-    """``Collector`` on one env process, ``MultiSyncCollector`` when ``num_workers > 1``.
+#: ``collector.backend`` choices (conf/collector/<name>.yaml): one env in this process, ``num_workers``
+#: env processes on this machine (TorchRL ``MultiSyncCollector``), or ``num_workers`` Ray actors
+#: (TorchRL ``RayCollector``, synchronous: every batch holds all workers' frames)
+COLLECTOR_BACKENDS = ("single", "multisync", "ray")
 
-    snapshot_state: a ``FrequencyControlEnv.snapshot_state`` from a checkpoint, restored before the
-    collector's first reset so that it draws the snapshots the interrupted run was about to use
-    (single-process collector only).
+
+def worker_seed(seed: int, worker: int, start_frame: int = 0) -> int:
+    """The seed of collector worker ``worker`` of a run seeded ``seed`` when it starts (or resumes) at
+    env step ``start_frame``: distinct per worker, run and start, so a resumed run draws new snapshots."""
+    return int(np.random.SeedSequence([seed, worker, start_frame]).generate_state(1)[0])
+
+
+@dataclass
+class WorkerEnvFactory:
+    """Builds a collector worker's training env in the worker's own process (picklable: the grid, the
+    env config and the dataset travel, the power-flow problem is built there): its snapshot stream
+    and the process's torch RNG (the exploration noise) seeded with ``seed``."""
+
+    grid: object
+    env_cfg: object
+    dataset: object
+    seed: int
+
+    def __call__(self):
+        torch.manual_seed(self.seed)
+        return make_train_env(self.grid, None, self.env_cfg, dataset=self.dataset, seed=self.seed)
+
+
+def make_collector(
+    env_fn,
+    policy,
+    collector_cfg,
+    total_frames: int,
+    init_random_frames: int,
+    snapshot_state: dict | None = None,
+    worker_env=None,
+    seed: int = 0,
+    start_frame: int = 0,
+):
+    """The collector that ``collector_cfg.backend`` names (``COLLECTOR_BACKENDS``).
+
+    "single": a ``Collector`` on ``env_fn()`` in this process. "multisync" / "ray": ``num_workers``
+    workers, worker ``i`` stepping ``worker_env(worker_seed(seed, i, start_frame))()`` (see ``WorkerEnvFactory``),
+    on local processes (``MultiSyncCollector``) or Ray actors (``RayCollector``, on the cluster at
+    ``collector.ray_address``, else ``RAY_ADDRESS``, else a local one started for the run, each actor
+    reserving ``collector.cpus_per_worker`` CPUs); a batch holds ``frames_per_batch`` frames from all
+    workers. snapshot_state: a ``FrequencyControlEnv.snapshot_state`` from a checkpoint, restored before
+    the collector's first reset so that it draws the snapshots the interrupted run was about to use
+    ("single" only: the workers of the others start new snapshot streams on resume).
     """
     # the policy reads only "observation": no InitTracker or other policy-side transforms to register
     common = dict(
@@ -229,14 +273,45 @@ def make_collector(
         total_frames=total_frames,
         init_random_frames=init_random_frames,
         device="cpu",
-        auto_register_policy_transforms=False,
     )
-    if int(collector_cfg.num_workers) > 1:
-        return MultiSyncCollector([EnvCreator(env_fn)] * int(collector_cfg.num_workers), policy, **common)
-    env = env_fn()
-    if snapshot_state is not None:
-        env.base_env.load_snapshot_state(snapshot_state)
-    return Collector(env, policy, **common)
+    backend = collector_cfg.get("backend", "single")
+    if backend == "single":
+        env = env_fn()
+        if snapshot_state is not None:
+            env.base_env.load_snapshot_state(snapshot_state)
+        return Collector(env, policy, auto_register_policy_transforms=False, **common)
+    factories = [worker_env(worker_seed(seed, i, start_frame)) for i in range(int(collector_cfg.num_workers))]
+    if backend == "multisync":
+        return MultiSyncCollector(factories, policy, auto_register_policy_transforms=False, **common)
+    from torchrl.collectors.distributed import RayCollector
+
+    from gridrl.scenarios.executors import LOCAL_SYSTEM_CONFIG, resolve_ray_address
+
+    address = resolve_ray_address(collector_cfg.get("ray_address"))
+    cpus = int(collector_cfg.get("cpus_per_worker", 1))
+    local_cpus = max(os.cpu_count() or 1, cpus * len(factories))
+    collector = RayCollector(
+        factories,
+        policy,
+        sync=True,
+        collector_kwargs={"auto_register_policy_transforms": False},
+        ray_init_config=dict(
+            address="local" if address is None else address,
+            num_cpus=local_cpus if address is None else None,
+            _system_config=LOCAL_SYSTEM_CONFIG if address is None else None,
+            include_dashboard=False,
+            logging_level=logging.WARNING,
+            log_to_driver=False,  # Ray prints each remote collector's multi-line repr; errors come back raised
+        ),
+        # torchrl logs every remote collector's full repr at INFO level
+        remote_configs={
+            "num_cpus": cpus,
+            "runtime_env": {"env_vars": {"RL_LOGGING_LEVEL": os.environ.get("RL_LOGGING_LEVEL", "WARNING")}},
+        },
+        **common,
+    )
+    collector.update_policy_weights_()  # the workers start from this process's weights
+    return collector
 
 
 def make_replay_buffer(buffer_cfg, batch_size: int) -> TensorDictReplayBuffer:

@@ -14,7 +14,7 @@ from gridrl.errors import InputError
 from gridrl.grid import Grid, build_grid
 from gridrl.grid.overlay import bundled_overlay
 from gridrl.objectives.sac_lagrangian import COST_ESTIMATES, LAGRANGE_UPDATERS
-from gridrl.training.builders import ACTIVATIONS
+from gridrl.training.builders import ACTIVATIONS, COLLECTOR_BACKENDS
 
 
 class ConfigError(InputError):
@@ -86,6 +86,7 @@ def validate_config(cfg: DictConfig) -> None:
     ):
         check_integer(cfg, key, low=1)
     check_integer(cfg, "collector.init_random_frames", low=0)
+    validate_collector(cfg)
     check_integer(cfg, "algo.normalize_observation", low=0)
     if OmegaConf.select(cfg, "algo.observation_projection") is not None:
         check_integer(cfg, "algo.observation_projection", low=0)
@@ -138,6 +139,37 @@ def validate_config(cfg: DictConfig) -> None:
         check_choice(cfg, key, allowed)
     if cfg.dataset.path and not Path(cfg.dataset.path).exists():
         raise ConfigError(f"config dataset.path={cfg.dataset.path!r}: no such dataset")
+
+
+def validate_collector(cfg: DictConfig) -> None:
+    """``collector.backend`` and what it needs: workers that split a batch evenly; for "ray", an
+    installed ``ray`` and a reachable ``collector.ray_address`` (else ``RAY_ADDRESS``). Raises ``ConfigError``."""
+    backend = OmegaConf.select(cfg, "collector.backend", default="single")
+    if backend not in COLLECTOR_BACKENDS:
+        raise ConfigError(
+            f"config collector.backend={backend!r}: must be one of {list(COLLECTOR_BACKENDS)} "
+            "(collector=multisync, collector=ray)"
+        )
+    workers = int(cfg.collector.num_workers)
+    if backend == "single":
+        if workers != 1:
+            raise ConfigError(
+                f"config collector.num_workers={workers}: the single collector steps one env in this process; "
+                "collector=multisync or collector=ray run workers"
+            )
+        return
+    per_batch = workers * int(cfg.env.batch_size)
+    if int(cfg.collector.frames_per_batch) % per_batch:
+        raise ConfigError(
+            f"config collector.frames_per_batch={cfg.collector.frames_per_batch}: must be a multiple of "
+            f"collector.num_workers x env.batch_size = {per_batch}"
+        )
+    if backend == "ray":
+        from gridrl.scenarios.executors import check_ray
+
+        check_integer(cfg, "collector.cpus_per_worker", low=1)
+        address = OmegaConf.select(cfg, "collector.ray_address")
+        check_ray(address, "config collector.ray_address", ConfigError, "config collector.backend='ray'")
 
 
 def annealed_lr(cfg: DictConfig, frames: int, seconds: float) -> float:

@@ -23,6 +23,7 @@ from gridrl.scenarios.problem import ControlProblem
 from gridrl.training.builders import (
     TRANSITION_KEYS,
     PolicyAverage,
+    WorkerEnvFactory,
     make_collector,
     make_loss,
     make_replay_buffer,
@@ -386,6 +387,9 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
         total_frames=max(total - progress.frames, 0),
         init_random_frames=max(int(cfg.collector.init_random_frames) - progress.frames, 0),
         snapshot_state=resume.get("env") if resume else None,
+        worker_env=partial(WorkerEnvFactory, setup.grid, cfg.env, setup.env_fn.keywords.get("dataset")),
+        seed=int(cfg.seed),
+        start_frame=progress.frames,
     )
     if resume is not None:  # after the collector's first reset, as in the uninterrupted run
         torch.set_rng_state(resume["torch_rng"])
