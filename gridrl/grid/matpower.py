@@ -109,6 +109,16 @@ _CHECKED_BLOCKS = ("bus", "gen", "branch", "gencost")  # no NaN / Inf allowed in
 _ALLOWED_INF = {("gen", QMAX): 1.0, ("gen", QMIN): -1.0}
 
 
+def branch_admittances(branch: np.ndarray, in_service: np.ndarray | None = None) -> tuple:
+    """MATPOWER's branch model: (Yff, Yft, Ytf, Ytt), each (n_branch,) complex per unit, from the case's
+    ``branch`` rows (R, X, B, TAP, SHIFT); with ``in_service`` (bool per branch) the others are zero."""
+    on = np.ones(len(branch), dtype=bool) if in_service is None else np.asarray(in_service, dtype=bool)
+    ys = np.where(on, 1.0 / (branch[:, BR_R] + 1j * branch[:, BR_X]), 0.0)
+    tap = np.where(branch[:, TAP] == 0, 1.0, branch[:, TAP]) * np.exp(1j * np.deg2rad(branch[:, SHIFT]))
+    ytt = ys + 0.5j * np.where(on, branch[:, BR_B], 0.0)
+    return ytt / (tap * np.conj(tap)), -ys / np.conj(tap), -ys / tap, ytt
+
+
 def column_name(block: str, col: int) -> str:
     """``"PMAX"`` for ``("gen", 8)``; ``"COST[2]"`` for gencost's cost columns; else ``"column 31"``."""
     names = COLUMN_NAMES.get(block, ())

@@ -53,7 +53,7 @@ import numpy as np
 from scipy.sparse import csr_matrix
 
 from gridrl.errors import InputError
-from gridrl.grid.matpower import BR_B, BR_R, BR_X, BS, BUS_TYPE, GS, REF_BUS_TYPE, SHIFT, TAP, VA, VG
+from gridrl.grid.matpower import BS, BUS_TYPE, GS, REF_BUS_TYPE, VA, VG, branch_admittances
 from gridrl.powerflow import PowerFlowInputs, PowerFlowResult
 from gridrl.scenarios.problem import ControlProblem
 
@@ -173,14 +173,7 @@ class ACOptimum:
         self._vset = vset
         self._va_ref = np.deg2rad(case.bus[self._ref, VA])
 
-        # MATPOWER's branch model (as oracle.admittance_matrix), per unit, without the status
-        br = case.branch
-        ys = 1.0 / (br[:, BR_R] + 1j * br[:, BR_X])
-        tap = np.where(br[:, TAP] == 0, 1.0, br[:, TAP]) * np.exp(1j * np.deg2rad(br[:, SHIFT]))
-        ytt = ys + 0.5j * br[:, BR_B]
-        yff = ytt / (tap * np.conj(tap))
-        yft = -ys / np.conj(tap)
-        ytf = -ys / tap
+        yff, yft, ytf, ytt = branch_admittances(case.branch)  # per unit, without the status
         f, t = g.branch_from_bus, g.branch_to_bus
         self._branch_on_case = g.branch_in_service.astype(np.float64)
 

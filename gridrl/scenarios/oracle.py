@@ -46,7 +46,7 @@ import numpy as np
 from scipy.sparse import csc_matrix, csr_matrix
 from scipy.sparse.linalg import splu
 
-from gridrl.grid.matpower import BR_X, BUS_TYPE, REF_BUS_TYPE, TAP
+from gridrl.grid.matpower import BR_X, BUS_TYPE, REF_BUS_TYPE, TAP, branch_admittances
 from gridrl.powerflow import PowerFlowInputs, PowerFlowResult
 from gridrl.scenarios.problem import ControlProblem
 
@@ -131,13 +131,7 @@ def admittance_matrix(problem: ControlProblem, outage: int = -1):
     in_service = g.branch_in_service.copy()
     if outage >= 0:
         in_service[outage] = False
-    ys = np.where(in_service, 1.0 / (br[:, 2] + 1j * br[:, BR_X]), 0.0)
-    bc = np.where(in_service, br[:, 4], 0.0)
-    tap = np.where(br[:, TAP] == 0, 1.0, br[:, TAP]) * np.exp(1j * np.deg2rad(br[:, 9]))
-    ytt = ys + 0.5j * bc
-    yff = ytt / (tap * np.conj(tap))
-    yft = -ys / np.conj(tap)
-    ytf = -ys / tap
+    yff, yft, ytf, ytt = branch_admittances(br, in_service)
     f, t = g.branch_from_bus, g.branch_to_bus
     shunt = (g.case.bus[:, 4] + 1j * g.case.bus[:, 5]) / g.base_mva
     n = g.n_bus

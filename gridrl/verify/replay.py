@@ -30,7 +30,7 @@ import numpy as np
 
 from gridrl.deploy import Decision, Snapshot
 from gridrl.errors import InputError
-from gridrl.grid.matpower import BR_B, BR_R, BR_X, BS, BUS_I, BUS_TYPE, GS, SHIFT, TAP, VA, VG, VM
+from gridrl.grid.matpower import BR_B, BR_R, BR_X, BS, BUS_I, BUS_TYPE, GS, SHIFT, TAP, VA, VG, VM, branch_admittances
 from gridrl.scenarios.problem import ControlProblem
 from gridrl.verify.dynamics import Dynamics, load_dynamics
 
@@ -211,18 +211,6 @@ class Replay:
         return out
 
 
-def _branch_admittances(case, base_mva: float):
-    """MATPOWER's branch model: (Yff, Yft, Ytf, Ytt) per branch (p.u.), out-of-service branches zero."""
-    br = case.branch
-    ys = 1.0 / (br[:, BR_R] + 1j * br[:, BR_X])
-    tap = np.where(br[:, TAP] == 0, 1.0, br[:, TAP]) * np.exp(1j * np.deg2rad(br[:, SHIFT]))
-    ytt = ys + 0.5j * br[:, BR_B]
-    yff = ytt / (tap * np.conj(tap))
-    yft = -ys / np.conj(tap)
-    ytf = -ys / tap
-    return yff, yft, ytf, ytt
-
-
 @dataclass
 class PreparedSnapshot:
     """An ANDES system built and initialised for one snapshot; replays of its decisions reuse it
@@ -283,7 +271,7 @@ class TimeDomainSimulator:
         self.ramp_s = ev["ramp_s"]
         self.n_ramp = max(1, int(math.ceil(ev["ramp_s"] / ev["ramp_step_s"] - 1e-9))) if ev["ramp_s"] > 0 else 1
         self.cache_dir = andes_cache_dir(cache_dir)
-        self._yff, self._yft, self._ytf, self._ytt = _branch_admittances(self.grid.case, self.grid.base_mva)
+        self._yff, self._yft, self._ytf, self._ytt = branch_admittances(self.grid.case.branch)
         self._sheet_busfreq = {}
         self._gen_machine = self._match_machines()
 
