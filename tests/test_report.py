@@ -17,6 +17,9 @@ def test_report_for_two_seeds_and_plain_sac(tmp_path):
         results[(algo, seed)] = train(
             train_cfg(tmp_path, f"seed={seed}", f"algo={algo}", *common), runs / algo / f"seed{seed}"
         )
+    hydra_dir = runs / "ssac" / "seed1" / ".hydra"  # as a Hydra run leaves it: the command is in the report
+    hydra_dir.mkdir()
+    (hydra_dir / "overrides.yaml").write_text(f"- seed=1\n- dataset.cache_dir={tmp_path}/cache\n")
     out = tmp_path / "report"
     report = make_report([runs], out, command="pytest")
     for name in ("report.md", "report.json", "agents.csv", "training_curves.csv", *report["figures"]):
@@ -48,6 +51,7 @@ def test_report_for_two_seeds_and_plain_sac(tmp_path):
     assert len(EnsembleDecider.from_report(ControlProblem(load_grid("ieee39")), out).policies) == 2
     md = (out / "report.md").read_text()
     assert "Table II" in md and "Table III" in md and md.count("| ssac seed") >= 2
+    assert f"    python recipes/train.py seed=1 dataset.cache_dir={tmp_path}/cache" in md.splitlines()
     # float16 weights (the large grids' option): the saved files hold float16 matrices, load into the same
     # rounded float32 numbers, the ONNX copy is smaller and matches them, and each row says what changed
     import torch

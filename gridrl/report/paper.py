@@ -342,6 +342,7 @@ def make_report(
                 "train_frames": trained.get("train_frames"),
                 "train_seconds": trained.get("train_seconds"),
                 "peak_rss_mb": trained.get("peak_rss_mb"),
+                "train_command": _train_command(run),
                 **({"float16_vs_float32": half_check} if half else {}),
             }
         )
@@ -433,6 +434,16 @@ def make_report(
         writer.writerows(agents + baselines)
     (out_dir / "report.md").write_text(_markdown(report, counts))
     return report
+
+
+def _train_command(run: Path) -> str | None:
+    """The train recipe's command line of a Hydra run (its ``.hydra/overrides.yaml``), paths under the
+    working folder written relative to it; None for a run made otherwise."""
+    overrides = run / ".hydra" / "overrides.yaml"
+    if not overrides.is_file():
+        return None
+    line = "python recipes/train.py " + " ".join(str(o) for o in OmegaConf.load(overrides))
+    return line.replace(f"{Path.cwd()}/", "")
 
 
 def _test_observations(problem: ControlProblem, snapshots) -> torch.Tensor:
@@ -576,6 +587,9 @@ def _markdown(report: dict, counts: dict) -> str:
             ),
             "",
         ]
+        commands = [a["train_command"] for a in train if a.get("train_command")]
+        if commands:
+            lines += ["Trained with (each run's `.hydra/overrides.yaml`):", ""] + [f"    {c}" for c in commands] + [""]
         if "ssac" in by_algo and "sac" in by_algo:
             ratio = np.mean(by_algo["ssac"]) / max(np.mean(by_algo["sac"]), 1e-9)
             lines += [f"SSAC's mean cumulative training cost is {ratio:.2f} of plain SAC's.", ""]
