@@ -148,17 +148,17 @@ def half_weights(actor_state: dict) -> dict:
     }
 
 
-def _onnx_half_initializers(path: Path, min_size: int = 1024) -> None:
-    """Store the ONNX model's float32 weights of ``min_size`` elements or more as float16, each followed
-    by a Cast back to float32: the file halves and ONNX Runtime computes in float32 with the same rounded
-    weights as a ``half_weights`` policy in PyTorch."""
+def _onnx_half_initializers(path: Path) -> None:
+    """Store the ONNX model's float32 weight matrices (2-d initializers) as float16, each followed by a
+    Cast back to float32: the file halves and ONNX Runtime computes in float32 with the same rounded
+    weights as a ``half_weights`` policy in PyTorch (whose biases and statistics stay float32 too)."""
     import onnx
     from onnx import TensorProto, helper, numpy_helper
 
     model = onnx.load(str(path))
     graph, casts, kept = model.graph, [], []
     for init in graph.initializer:
-        if init.data_type == TensorProto.FLOAT and int(np.prod(init.dims)) >= min_size:
+        if init.data_type == TensorProto.FLOAT and len(init.dims) == 2:
             half = numpy_helper.from_array(numpy_helper.to_array(init).astype(np.float16), init.name + "_fp16")
             kept.append(half)
             casts.append(helper.make_node("Cast", [half.name], [init.name], to=TensorProto.FLOAT))
