@@ -141,7 +141,7 @@ def quantize_policy(policy: DeterministicPolicy) -> nn.Module:
 def half_weights(actor_state: dict) -> dict:
     """A copy of an actor's state dict with every weight matrix (2-d float tensor) in float16.
 
-    Halves a policy file on large grids (activsg2000: the first layer is 9,520 x 256); biases and the
+    Halves a policy file on large grids (activsg2000: the 9,634 x 512 observation projection); biases and the
     observation statistics stay float32. ``load_policy`` computes in float32 with the rounded weights."""
     return {
         k: v.to(torch.float16) if v.is_floating_point() and v.dim() == 2 else v.clone() for k, v in actor_state.items()
