@@ -13,7 +13,8 @@ Peer in the same run: one raw lightsim2grid ``ac_pf`` of the grid.
 
 ``--report docs/results/<grid> --dataset data/datasets/<test split>`` times the trained ensemble instead:
 ``EnsembleDecider.from_report`` on the report's saved policies, deciding the split's test snapshots (their
-stored post-disturbance states passed in), p50 / p99 of observation + policies + validation.
+post-disturbance states passed in, solved first where
+the split does not store them), p50 / p99 of observation + policies + validation.
 """
 
 import argparse
@@ -122,7 +123,9 @@ def trained_ensemble(args) -> None:
     times, sources = [], {}
     for i in range(n + 5):
         row = test[i % n]
-        d = decider.decide(Snapshot.from_mapping(row), post=stored_result(row, "post"))
+        snap = Snapshot.from_mapping(row)
+        post = stored_result(row, "post")  # large grids' splits keep no states: solved here, outside the timing
+        d = decider.decide(snap, post=post if post is not None else problem.solve(snap.inputs()))
         t = d.timings_ms
         if i >= 5:
             times.append(t["observation"] + t["policies"] + t["validation"])
