@@ -461,20 +461,13 @@ class TimeDomainSimulator:
                 for r in dyn.sheets[dyn.governors]
                 if str(r["syn"]) in machine_gen
             }
+
+            def alter(idx: str, model: str, dev: str, src: str, t: float, amount: float = 0.0) -> None:
+                """An ANDES ``Alter`` event: set ``dev``'s ``src`` to ``amount`` (p.u.) at ``t`` seconds."""
+                ss.add("Alter", dict(idx=idx, model=model, dev=dev, src=src, attr="v", t=t, method="=", amount=amount))
+
             for h in range(len(g.hvdc)):
-                ss.add(
-                    "Alter",
-                    dict(
-                        idx=f"block{h}",
-                        model="FLoad",
-                        dev=f"fhvdc{h}",
-                        src="pv0",
-                        attr="v",
-                        t=self.t_block_s,
-                        method="=",
-                        amount=-float(snap.hvdc_p_mw[h]) / base,
-                    ),
-                )
+                alter(f"block{h}", "FLoad", f"fhvdc{h}", "pv0", self.t_block_s, -float(snap.hvdc_p_mw[h]) / base)
             ramp_names, shed_names = {}, {}
             for i in range(n_gen):
                 if not gen_on[i] or i not in gov_of_gen:
@@ -483,50 +476,13 @@ class TimeDomainSimulator:
                     t = self.t_decision_s + (k * self.ramp_s / self.n_ramp if self.n_ramp > 1 else 0.0)
                     name = f"rd{i}_{k}"
                     ramp_names[name] = (i, k)
-                    ss.add(
-                        "Alter",
-                        dict(
-                            idx=name,
-                            model=dyn.governors,
-                            dev=gov_of_gen[i],
-                            src="paux0",
-                            attr="v",
-                            t=t,
-                            method="=",
-                            amount=0.0,
-                        ),
-                    )
+                    alter(name, dyn.governors, gov_of_gen[i], "paux0", t)
             if slack_gen >= 0 and slack_gen in gov_of_gen:
-                ss.add(
-                    "Alter",
-                    dict(
-                        idx="align",
-                        model=dyn.governors,
-                        dev=gov_of_gen[slack_gen],
-                        src="paux0",
-                        attr="v",
-                        t=self.t_block_s,
-                        method="=",
-                        amount=0.0,
-                    ),
-                )
-            if len(g.controllable_loads):
-                for j in g.controllable_loads:
-                    name = f"shed{j}"
-                    shed_names[name] = int(j)
-                    ss.add(
-                        "Alter",
-                        dict(
-                            idx=name,
-                            model="FLoad",
-                            dev=f"fload{j}",
-                            src="pv0",
-                            attr="v",
-                            t=self.t_decision_s,
-                            method="=",
-                            amount=0.0,
-                        ),
-                    )
+                alter("align", dyn.governors, gov_of_gen[slack_gen], "paux0", self.t_block_s)
+            for j in g.controllable_loads:
+                name = f"shed{j}"
+                shed_names[name] = int(j)
+                alter(name, "FLoad", f"fload{j}", "pv0", self.t_decision_s)
             ss.setup()
             reason = ""
             ok = bool(ss.PFlow.run())
