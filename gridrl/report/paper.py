@@ -270,7 +270,7 @@ def make_report(
     ``save_policies``, every safe agent's policy goes to ``out_dir/policies/<algo>_seed<k>.pt`` (loads
     with ``weights_only=True``; ``EnsembleDecider.from_report(problem, out_dir)`` builds the ensemble
     from them) and ``.onnx`` (when the ``deploy`` extra is installed). ``policy_dtype="float16"`` saves
-    float16 weights (``half_weights``; for activsg2000's 9,520-wide first layer) and evaluates those
+    float16 weights (``half_weights``; for activsg2000's 9,634 x 512 projection) and evaluates those
     policies throughout; each agent row then says how its decisions differ from the float32 policy's.
     """
     if policy_dtype not in ("float32", "float16"):
