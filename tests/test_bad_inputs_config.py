@@ -79,6 +79,11 @@ def _recipe(tmp_path, script, *overrides):
     [
         ("train.py", "algo.gamma=1.5", r"^error: config algo.gamma=1.5: must be a finite number > 0 and <= 1$"),
         ("train.py", "buffer.size=10", r"^error: config buffer.size=10: smaller than optim.batch_size=256"),
+        (  # eq. 22 would pay an overflow more than a safe decision on ieee39's 43 MW of losses
+            "train.py",
+            "env.reward.e1=0.5",
+            r"^error: config env.reward.e1=0.5: on ieee39 a safe decision would earn .* set env.reward.e1 > 0.65 ",
+        ),
         ("make_dataset.py", "freq_tolerance_hz=-1", r"^error: dataset config freq_tolerance_hz=-1: must be a positive"),
         ("train.py", "algo=nope", r"Could not find 'algo/nope'"),  # Hydra's own refusal of unknown groups and keys
         ("train.py", "optim.learning_rate=0.1", r"Could not override 'optim.learning_rate'"),

@@ -10,7 +10,7 @@ from torchrl.envs.utils import check_env_specs
 
 import gridrl  # noqa: F401  (registers the gymnasium env)
 from gridrl.envs import FrequencyControlEnv, FrequencyControlReward, make_env
-from gridrl.grid import GridConfigError
+from gridrl.grid import GridConfigError, load_grid
 from gridrl.scenarios.dataset import DatasetConfig, make_dataset
 
 
@@ -175,3 +175,34 @@ def test_benchmark_residual_actions_cover_the_imbalance(grid, problem, dataset):
     beta = problem.engine.beta_mw_per_hz
     assert np.median(residual["reserve_share"]) > 100.0  # random eq. 18 actions leave hundreds of MW
     assert np.all(residual["benchmark_residual"] / beta < problem.freq_tolerance_hz)
+
+
+@pytest.mark.parametrize("name", ["ieee39", "ieee118", "activsg2000"])
+def test_grid_presets_pay_every_safe_decision_more_than_an_overflow(name):
+    """Eq. 22 with each grid's training preset: E1 - C_sys/E2 > 0 (the most an overflow earns) for the
+    benchmark's dispatch on sampled snapshots, and the config check passes; with the default E1 = 1,
+    E2 = 100 the two larger grids would pay overflows more (their presets exist for that)."""
+    from hydra import compose, initialize_config_dir
+
+    from gridrl.envs.transforms import safe_reward_floor
+    from gridrl.scenarios.problem import ControlProblem
+    from gridrl.training.config import ConfigError, check_reward_offset
+    from tests.conftest import CONF
+
+    with initialize_config_dir(config_dir=CONF, version_base=None):
+        cfg = compose("train", overrides=[f"grid={name}"])
+    grid = load_grid(name)
+    problem = ControlProblem(grid)
+    check_reward_offset(cfg, problem)
+    reward = cfg.env.reward
+    env = FrequencyControlEnv(grid, batch_size=(16,), seed=3, problem=problem, action_mode="benchmark_residual")
+    td = env.reset()
+    td["action"] = env.benchmark_action()
+    loss_mw = env.step(td)["next", "loss_mw"].double()
+    assert (reward.e1 - loss_mw / reward.e2 > 0).all()
+    assert safe_reward_floor(problem, reward.e1, reward.e2) > 0
+    if name != "ieee39":
+        assert safe_reward_floor(problem, 1.0, 100.0) <= 0
+        cfg.env.reward.e1, cfg.env.reward.e2 = 1.0, 100.0
+        with pytest.raises(ConfigError, match=rf"env.reward.e1=1.0: on {name} a safe decision would earn"):
+            check_reward_offset(cfg, problem)

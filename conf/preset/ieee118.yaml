@@ -2,9 +2,13 @@
 # Training preset of ieee118 (picked by grid=ieee118): 54 plants, about 650-dim observation.
 # Wider networks, a larger env batch (the power flows are 3x dearer than ieee39's) and a time budget
 # of 20 minutes per seed on one core.
+# Eq. 22's offset E1 = 4: with the default 1, the nominal 145 MW of losses / E2 = 100 make every safe
+# reward negative, below a small overflow's, and plain SAC learns to overflow (safe_reward_floor).
 network_hidden: [256, 256]
 env:
   batch_size: 32
+  reward:
+    e1: 4.0
 collector:
   total_frames: 80000
 time_budget_s: 1200

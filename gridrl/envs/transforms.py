@@ -8,8 +8,31 @@ from torchrl.data import Composite, Unbounded
 from torchrl.envs import Compose, RewardSum, TransformedEnv
 from torchrl.envs.transforms import Transform
 
+from gridrl.envs.frequency_env import production_cost_per_h
+
 REWARD_VARIANTS = ("strict", "paper")
 C_SYS_KEYS = ("loss_mw", "production_cost_per_h")  # eq. 19: system losses or production cost
+#: C_sys a safe decision may reach, as a multiple of the nominal operating point's (loads up to 110 %
+#: and a re-dispatch away from the nominal dispatch): eq. 22 keeps safe rewards positive up to it
+C_SYS_MARGIN = 1.5
+
+
+def nominal_c_sys(problem, c_sys: str = "loss_mw") -> float:
+    """Eq. 19's C_sys at the grid's nominal operating point (MW of losses or $/h of production cost)."""
+    if c_sys == "loss_mw":
+        return float(problem.nominal.result.loss_mw[0])
+    return float(production_cost_per_h(problem.grid, problem.nominal.gen_p_mw[None])[0])
+
+
+def safe_reward_floor(problem, e1: float = 1.0, e2: float = 100.0, c_sys: str = "loss_mw") -> float:
+    """E1 - C_SYS_MARGIN * C_sys(nominal) / E2: the least eq. 22 pays a safe decision on this grid.
+
+    An unsafe decision gets at most 0 (-D_overflow/E3 - D_p/E4), so this must be positive: the paper's
+    E1 is "a positive offset coefficient which makes the reward positive when the conditions are met".
+    With E1 too small for a grid's losses (E1 = 1, E2 = 100 on ieee118's 145 MW), a small overflow
+    earns more than any safe decision and plain SAC learns to overflow.
+    """
+    return float(e1) - C_SYS_MARGIN * nominal_c_sys(problem, c_sys) / float(e2)
 
 
 class _StepSignal(Transform):

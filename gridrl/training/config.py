@@ -9,7 +9,7 @@ from pathlib import Path
 from omegaconf import DictConfig, OmegaConf
 
 from gridrl.envs.frequency_env import ACTION_MODES
-from gridrl.envs.transforms import C_SYS_KEYS, REWARD_VARIANTS
+from gridrl.envs.transforms import C_SYS_KEYS, C_SYS_MARGIN, REWARD_VARIANTS, nominal_c_sys, safe_reward_floor
 from gridrl.errors import InputError
 from gridrl.grid import Grid, build_grid
 from gridrl.grid.overlay import bundled_overlay
@@ -139,6 +139,21 @@ def validate_config(cfg: DictConfig) -> None:
         check_choice(cfg, key, allowed)
     if cfg.dataset.path and not Path(cfg.dataset.path).exists():
         raise ConfigError(f"config dataset.path={cfg.dataset.path!r}: no such dataset")
+
+
+def check_reward_offset(cfg: DictConfig, problem) -> None:
+    """Eq. 22's safe branch stays above its unsafe one on ``problem``'s grid (``safe_reward_floor``)."""
+    reward = cfg.env.reward
+    floor = safe_reward_floor(problem, float(reward.e1), float(reward.e2), str(reward.c_sys))
+    if floor <= 0:
+        c_nominal = nominal_c_sys(problem, str(reward.c_sys))
+        need = C_SYS_MARGIN * c_nominal / float(reward.e2)
+        raise ConfigError(
+            f"config env.reward.e1={reward.e1}: on {problem.grid.name} a safe decision would earn "
+            f"E1 - C_sys/E2 <= {reward.e1} - {C_SYS_MARGIN} x {c_nominal:.0f}/{reward.e2} <= 0, no more than an "
+            f"overflow (eq. 22), so agents would learn to overflow; set env.reward.e1 > {need:.2f} "
+            "(or a larger env.reward.e2)"
+        )
 
 
 def validate_collector(cfg: DictConfig) -> None:

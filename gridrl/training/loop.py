@@ -40,7 +40,7 @@ from gridrl.training.checkpoint import (
     save_checkpoint,
     save_policy,
 )
-from gridrl.training.config import annealed_lr, grid_from_cfg, validate_config
+from gridrl.training.config import annealed_lr, check_reward_offset, grid_from_cfg, validate_config
 from gridrl.training.evaluation import decision_time_ms, evaluate_policy, hardware
 from gridrl.training.projection import ObservationProjection, fit_projection
 
@@ -311,6 +311,7 @@ class Setup:
 def make_setup(cfg: DictConfig) -> Setup:
     grid = grid_from_cfg(cfg.grid)
     problem = ControlProblem(grid, freq_tolerance_hz=float(cfg.env.freq_tolerance_hz))
+    check_reward_offset(cfg, problem)
     test, _ = eval_dataset(cfg, grid, problem)
     train_data = load_dataset(cfg.dataset.path)[0] if cfg.dataset.path and cfg.dataset.train_from_dataset else None
     env_fn = partial(make_train_env, grid, problem, cfg.env, dataset=train_data, seed=int(cfg.seed))
