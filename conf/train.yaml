@@ -28,6 +28,11 @@ dataset:
   cache_dir: ${hydra:runtime.cwd}/data/datasets
 checkpoint:
   save_buffer: true
+bc:                       # beyond the paper: a behaviour-cloning warm start of the actor (runs named <algo>_bc)
+  dataset: null           # a dataset whose train split has oracle labels (make_dataset.py ... oracle_train=true)
+  epochs: 30              # passes of Adam over its feasible labels before the first env step
+  batch_size: 256
+  lr: 1.0e-3
 
 hydra:
   searchpath:             # the bundled grid overlays ship inside the package

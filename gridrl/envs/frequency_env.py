@@ -139,6 +139,45 @@ def apply_redispatch(
     return setpoint, shed
 
 
+def redispatch_action(
+    problem: ControlProblem,
+    setpoint_mw: np.ndarray,
+    target_setpoint_mw: np.ndarray,
+    load_p_mw: np.ndarray,
+    target_shed_mw: np.ndarray,
+) -> np.ndarray:
+    """(B, n_actions) actions in [-1, 1] whose eq.-18 moves come closest to given target setpoints and shedding
+    (an oracle's or the optimum's labels): the inverse of ``apply_redispatch``.
+
+    Plant k's action is its units' summed move over their summed reserve in that direction, so a plant's total
+    move is exact within its reserve and its units share it as eq. 18 shares it; a controllable load's is its
+    shed MW over its sheddable MW. Either mode covers what is left of the imbalance the same way, so one
+    action serves both (``benchmark_residual`` covers the rest of the lost power as for any action)."""
+    g = problem.grid
+    move = np.asarray(target_setpoint_mw, dtype=np.float64) - setpoint_mw
+    plant = np.where(g.plant_of_gen >= 0, g.plant_of_gen, g.n_plant)  # units in no plant: a dropped bin
+    n_rows = move.shape[0]
+    plant_move = np.zeros((n_rows, g.n_plant + 1))
+    up, down = np.zeros_like(plant_move), np.zeros_like(plant_move)
+    for out, values in (
+        (plant_move, move),
+        (up, problem.up_reserve_mw(setpoint_mw)),
+        (down, problem.down_reserve_mw(setpoint_mw)),
+    ):
+        np.add.at(out, (slice(None), plant), values)
+    reserve = np.where(plant_move >= 0, up, down)[:, : g.n_plant]
+    plant_move = plant_move[:, : g.n_plant]
+    action = np.divide(plant_move, reserve, out=np.zeros_like(plant_move), where=reserve > 1e-9)
+    if len(g.controllable_loads):
+        loads = g.controllable_loads
+        sheddable = g.max_shed_fraction * np.clip(load_p_mw[:, loads], 0.0, None)
+        shed = np.asarray(target_shed_mw, dtype=np.float64)[:, loads]
+        action = np.concatenate(
+            [action, np.divide(shed, sheddable, out=np.zeros_like(shed), where=sheddable > 1e-9)], axis=1
+        )
+    return np.clip(action, -1.0, 1.0)
+
+
 class FrequencyControlEnv(EnvBase):
     """Coordinated frequency and tie-line flow control over disturbance snapshots.
 

@@ -89,6 +89,11 @@ class PolicyAverage:
     def update(self) -> None:
         torch._foreach_lerp_(self._average, self._live, 1.0 - self.decay)
 
+    @torch.no_grad()
+    def reset(self) -> None:
+        """Start the average again from the live actor (after a warm start changed it)."""
+        torch._foreach_copy_(self._average, self._live)
+
 
 def _tanh_gaussian(net: nn.Module) -> ProbabilisticActor:
     module = TensorDictModule(net, in_keys=["observation"], out_keys=["loc", "scale"])

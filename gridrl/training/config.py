@@ -139,6 +139,13 @@ def validate_config(cfg: DictConfig) -> None:
         check_choice(cfg, key, allowed)
     if cfg.dataset.path and not Path(cfg.dataset.path).exists():
         raise ConfigError(f"config dataset.path={cfg.dataset.path!r}: no such dataset")
+    bc_dataset = OmegaConf.select(cfg, "bc.dataset")
+    if bc_dataset is not None:
+        if not Path(bc_dataset).exists():
+            raise ConfigError(f"config bc.dataset={bc_dataset!r}: no such dataset")
+        check_integer(cfg, "bc.epochs", low=1)
+        check_integer(cfg, "bc.batch_size", low=1)
+        check_number(cfg, "bc.lr", low=0, open_low=True)
 
 
 def check_reward_offset(cfg: DictConfig, problem) -> None:

@@ -42,6 +42,7 @@ from gridrl.training.checkpoint import (
 )
 from gridrl.training.config import annealed_lr, check_reward_offset, grid_from_cfg, validate_config
 from gridrl.training.evaluation import decision_time_ms, evaluate_policy, hardware
+from gridrl.training.imitation import labelled_rows, oracle_demonstrations, pretrain_actor
 from gridrl.training.projection import ObservationProjection, fit_projection
 
 LOG_FIELDS = (
@@ -206,6 +207,7 @@ class Progress:
     history: list = field(default_factory=list)
     train_cost: float = 0.0
     dropped: int = 0
+    bc: dict | None = None  # the behaviour-cloning warm start's figures (``bc.dataset``), None without one
 
     def collect(self, batch: TensorDict, buffer, loss, cost_estimate: str, projection=None) -> int:
         """Put the finite transitions of ``batch`` into ``buffer`` (both observations through ``projection``
@@ -306,12 +308,14 @@ class Setup:
     buffer: object
     meta: dict
     config: dict
+    demonstrations: TensorDict | None = None  # the train split of ``bc.dataset`` (oracle labels)
 
 
 def make_setup(cfg: DictConfig) -> Setup:
     grid = grid_from_cfg(cfg.grid)
     problem = ControlProblem(grid, freq_tolerance_hz=float(cfg.env.freq_tolerance_hz))
     check_reward_offset(cfg, problem)
+    demonstrations = bc_split(cfg, problem)
     test, _ = eval_dataset(cfg, grid, problem)
     train_data = load_dataset(cfg.dataset.path)[0] if cfg.dataset.path and cfg.dataset.train_from_dataset else None
     env_fn = partial(make_train_env, grid, problem, cfg.env, dataset=train_data, seed=int(cfg.seed))
@@ -337,7 +341,7 @@ def make_setup(cfg: DictConfig) -> Setup:
         "fingerprint": grid_fingerprint(problem),
         "obs_size": obs_size,
         "n_actions": n_actions,
-        "algo": cfg.algo.name,
+        "algo": cfg.algo.name + ("_bc" if demonstrations is not None else ""),
         "seed": int(cfg.seed),
         "action_mode": cfg.env.action_mode,
     }
@@ -350,7 +354,46 @@ def make_setup(cfg: DictConfig) -> Setup:
         make_replay_buffer(cfg.buffer, cfg.optim.batch_size),
         meta,
         config,
+        demonstrations,
     )
+
+
+def bc_split(cfg: DictConfig, problem: ControlProblem) -> TensorDict | None:
+    """The train split of ``bc.dataset`` (None without one), checked for this grid and for oracle labels."""
+    path = OmegaConf.select(cfg, "bc.dataset")
+    if not path:
+        return None
+    train_split, _, meta = load_dataset(path)
+    if meta.get("fingerprint") != grid_fingerprint(problem):
+        raise CheckpointMismatchError(
+            f"config bc.dataset={path!r}: made for fingerprint {meta.get('fingerprint')}, "
+            f"grid {problem.grid.name} has {grid_fingerprint(problem)}"
+        )
+    labelled_rows(train_split, f"config bc.dataset={path!r}")
+    return train_split
+
+
+def warm_start(cfg: DictConfig, setup: Setup) -> dict:
+    """Fit the actor to the oracle's labels of ``bc.dataset`` and restart the actor's average from it."""
+    obs, actions = oracle_demonstrations(
+        setup.problem, setup.demonstrations, cfg.env.action_mode, name=f"config bc.dataset={cfg.bc.dataset!r}"
+    )
+    stats = pretrain_actor(
+        setup.learner.actor,
+        obs,
+        actions,
+        epochs=int(cfg.bc.epochs),
+        batch_size=int(cfg.bc.batch_size),
+        lr=float(cfg.bc.lr),
+        seed=int(cfg.seed),
+    )
+    if setup.learner.average is not None:
+        setup.learner.average.reset()
+    print(
+        f"behaviour cloning on {stats['rows']} oracle labels: action MSE {stats['mse_before']:.4f} -> "
+        f"{stats['mse_after']:.4f} in {stats['seconds']:.0f} s"
+    )
+    return {"dataset": str(cfg.bc.dataset), **stats}
 
 
 def restore(setup: Setup, resume: dict, path: Path) -> Progress:
@@ -380,6 +423,8 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
     setup = make_setup(cfg)
     learner, buffer = setup.learner, setup.buffer
     progress = restore(setup, resume, run_dir / CHECKPOINT) if resume is not None else Progress()
+    if setup.demonstrations is not None and resume is None:
+        progress.bc = warm_start(cfg, setup)
     total = int(cfg.collector.total_frames)
     collector = make_collector(
         setup.env_fn,
@@ -457,11 +502,12 @@ def finish(cfg, run_dir: Path, setup: Setup, progress: Progress, start: float) -
         mean_decision_ms=decision_time_ms(policy, torch.zeros(1, setup.meta["obs_size"])),
         hardware=hardware(),
         seed=int(cfg.seed),
-        algo=cfg.algo.name,
+        algo=setup.meta["algo"],
         train_cost_cumulative=progress.train_cost,
         train_frames=progress.frames,
         dropped_nonfinite_transitions=progress.dropped,
         peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,  # Linux reports KiB
+        bc=progress.bc,
         train_seconds=progress.history[-1]["seconds"] if progress.history else time.perf_counter() - start,
     )
     np.savez(run_dir / "eval_per_snapshot.npz", **final.pop("per_snapshot"))

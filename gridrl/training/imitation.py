@@ -1,0 +1,111 @@
+"""Behaviour cloning from the oracle's labels: an optional warm start of the actor (beyond the paper).
+
+``bc.dataset`` names a dataset whose train split carries oracle labels (``recipes/make_dataset.py ...
+oracle_train=true``). Before the first env step the actor is fitted by least squares to the actions that
+reproduce the oracle's feasible re-dispatches (``redispatch_action``), on the observations the env gives
+for those snapshots; SSAC (or SAC) then trains as usual from there. Runs with a warm start are named
+``<algo>_bc`` so that reports keep them beside the pure ones, never in their place.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from gridrl.envs.frequency_env import FrequencyControlEnv, redispatch_action
+from gridrl.errors import InputError
+from gridrl.scenarios.problem import ControlProblem
+
+LABEL_KEYS = (("oracle", "feasible"), ("oracle", "gen_setpoint_mw"), ("oracle", "shed_mw"))
+
+
+def labelled_rows(split: TensorDictBase, name: str = "dataset") -> np.ndarray:
+    """Indices of ``split``'s rows with a feasible oracle label; ``InputError`` naming ``name`` if there is none."""
+    missing = [k for k in LABEL_KEYS if k not in set(split.keys(True, True))]
+    if missing:
+        raise InputError(
+            f"{name}: its train split has no oracle labels ({'/'.join(missing[0])} missing); make it with "
+            "recipes/make_dataset.py ... oracle_train=true"
+        )
+    feasible = np.flatnonzero(split.get(("oracle", "feasible")).numpy())
+    if len(feasible) == 0:
+        raise InputError(f"{name}: none of its {split.batch_size[0]} oracle labels is feasible")
+    return feasible
+
+
+def oracle_demonstrations(
+    problem: ControlProblem, split: TensorDictBase, action_mode: str, batch_size: int = 256, name: str = "dataset"
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """(N, obs_size) observations and (N, n_actions) actions of the oracle's feasible labels in ``split``.
+
+    The observations are the env's own after a reset to each snapshot (solved here when the split stores
+    no states). Raises ``InputError`` naming ``name`` when the split has no oracle labels or no feasible one.
+    """
+    feasible = labelled_rows(split, name)
+    labelled = split[torch.as_tensor(feasible)]
+    n = len(feasible)
+    env = FrequencyControlEnv(
+        problem.grid,
+        dataset=labelled,
+        batch_size=(min(batch_size, n),),
+        sequential=True,
+        problem=problem,
+        action_mode=action_mode,
+    )
+    observations, index = [], []
+    while sum(len(i) for i in index) < n:
+        td = env.reset()
+        observations.append(td["observation"])
+        index.append(td["snapshot_index"].reshape(-1))
+    obs, idx = torch.cat(observations)[:n], torch.cat(index)[:n].numpy()
+    rows = labelled[torch.as_tensor(idx)]
+    action = redispatch_action(
+        problem,
+        rows.get("gen_setpoint_mw").numpy(),
+        rows.get(("oracle", "gen_setpoint_mw")).numpy(),
+        rows.get("load_p_mw").numpy(),
+        rows.get(("oracle", "shed_mw")).numpy(),
+    )
+    return obs, torch.as_tensor(action, dtype=torch.float32)
+
+
+def pretrain_actor(
+    actor: torch.nn.Module,
+    observations: torch.Tensor,
+    actions: torch.Tensor,
+    epochs: int,
+    batch_size: int,
+    lr: float,
+    seed: int = 0,
+) -> dict:
+    """Fit ``actor``'s deterministic action (tanh of the Gaussian's mean) to ``actions`` by mean squared
+    error, ``epochs`` passes of Adam over shuffled minibatches. Returns the MSE before and after (on all
+    rows), the row count and the seconds taken."""
+    params = [p for p in actor.parameters() if p.requires_grad]
+    optim = torch.optim.Adam(params, lr=lr)
+    gen = torch.Generator().manual_seed(seed)
+    n = observations.shape[0]
+    start = time.perf_counter()
+
+    def mse(obs: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        out = actor(TensorDict({"observation": obs}, [obs.shape[0]]))["action"]
+        return torch.nn.functional.mse_loss(out, target)
+
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        with torch.no_grad():
+            before = float(mse(observations, actions))
+        for _ in range(epochs):
+            order = torch.randperm(n, generator=gen)
+            for s in range(0, n, batch_size):
+                rows = order[s : s + batch_size]
+                loss = mse(observations[rows], actions[rows])
+                optim.zero_grad()
+                loss.backward()
+                optim.step()
+        with torch.no_grad():
+            after = float(mse(observations, actions))
+    return {"rows": n, "mse_before": before, "mse_after": after, "seconds": time.perf_counter() - start}
