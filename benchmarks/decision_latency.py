@@ -48,6 +48,9 @@ def main() -> None:
     parser.add_argument("--snapshots", type=int, default=8)
     parser.add_argument("--report", default=None, help="a report folder with saved policies (trained ensemble)")
     parser.add_argument("--dataset", default=None, help="with --report: the dataset whose test snapshots to decide")
+    parser.add_argument(
+        "--validation-threads", default=None, help="with --report: comma-separated thread counts to compare"
+    )
     args = parser.parse_args()
     torch.set_num_threads(1)
     if args.report:
@@ -117,25 +120,33 @@ def trained_ensemble(args) -> None:
 
     report = json.loads(Path(args.report, "report.json").read_text())
     problem = ControlProblem(load_grid(report["grid"]), freq_tolerance_hz=report["freq_tolerance_hz"])
-    decider = EnsembleDecider.from_report(problem, args.report, fallback="oracle")
     test = load_dataset(args.dataset)[1]
     n = min(args.repeats, test.batch_size[0])
-    times, sources = [], {}
-    for i in range(n + 5):
-        row = test[i % n]
-        snap = Snapshot.from_mapping(row)
-        post = stored_result(row, "post")  # large grids' splits keep no states: solved here, outside the timing
-        d = decider.decide(snap, post=post if post is not None else problem.solve(snap.inputs()))
-        t = d.timings_ms
-        if i >= 5:
-            times.append(t["observation"] + t["policies"] + t["validation"])
-            kind = d.source.split()[0]
-            sources[kind] = sources.get(kind, 0) + 1
-    p50, p99 = percentiles(times)
-    print(
-        f"{report['grid']}: trained ensemble of {len(decider.policies)} ({args.report}), {n} test snapshots: "
-        f"observation + policies + validation p50 {p50:.2f} / p99 {p99:.2f} ms; decisions by source {sources}"
-    )
+    cases = []
+    for i in range(n):
+        snap = Snapshot.from_mapping(test[i])
+        post = stored_result(test[i], "post")  # large grids' splits keep no states: solved here, not timed
+        cases.append((snap, post if post is not None else problem.solve(snap.inputs())))
+    threads = [None] if args.validation_threads is None else [int(t) for t in args.validation_threads.split(",")]
+    for n_threads in threads:
+        decider = EnsembleDecider.from_report(problem, args.report, fallback="oracle", validation_threads=n_threads)
+        parts = {"observation": [], "policies": [], "validation": []}
+        sources = {}
+        for i in range(n + 5):
+            snap, post = cases[i % n]
+            d = decider.decide(snap, post=post)
+            if i >= 5:
+                for key, values in parts.items():
+                    values.append(d.timings_ms[key])
+                kind = d.source.split()[0]
+                sources[kind] = sources.get(kind, 0) + 1
+        p50, p99 = percentiles(np.sum(list(parts.values()), axis=0))
+        detail = ", ".join(f"{k} p50 {np.percentile(v, 50):.2f}" for k, v in parts.items())
+        print(
+            f"{report['grid']}: trained ensemble of {len(decider.policies)} ({args.report}), {n} test snapshots, "
+            f"{decider.validation_threads} validation threads: observation + policies + validation p50 {p50:.2f} / "
+            f"p99 {p99:.2f} ms ({detail}); decisions by source {sources}"
+        )
 
 
 if __name__ == "__main__":

@@ -33,6 +33,7 @@ bc:                       # beyond the paper: a behaviour-cloning warm start of 
   epochs: 30              # passes of Adam over its feasible labels before the first env step
   batch_size: 256
   lr: 1.0e-3
+  critic_warmup_updates: 1000  # the first updates train the critics only, on the cloned policy's experience
 
 hydra:
   searchpath:             # the bundled grid overlays ship inside the package

@@ -87,3 +87,26 @@ def test_train_with_a_warm_start_names_the_run_and_resumes_without_cloning_again
     resumed = train(cfg2, tmp_path / "run")
     assert resumed["train_frames"] >= 1536 and resumed["bc"] == result["bc"]  # carried, not cloned again
     assert load_dataset(labelled[0])[0].batch_size[0] == 144
+
+
+def test_critic_warmup_updates_leave_the_actor_alone(tmp_path, grid, problem):
+    """With ``actor_delay`` N, the first N updates move the critics only; update N + 1 moves the actor."""
+    from gridrl.training.builders import TRANSITION_KEYS
+    from gridrl.training.loop import make_learner
+
+    cfg = train_cfg(tmp_path)
+    env = make_env(FrequencyControlEnv(grid, batch_size=(64,), seed=1, problem=problem))
+    td = env.reset()
+    td["action"] = env.action_spec.rand()
+    sample = env.step(td).select(*TRANSITION_KEYS)
+    learner = make_learner(cfg, env.base_env.observation_size(), env.base_env.n_actions, None)
+    learner.actor_delay = 3
+    actor0 = [p.detach().clone() for p in learner.actor.parameters()]
+    critic0 = [p.detach().clone() for p in learner.loss.qvalue_network_params.values(True, True)]
+    for _ in range(3):
+        learner.update(sample)
+    assert all(torch.equal(a, b) for a, b in zip(actor0, learner.actor.parameters()))
+    assert not all(torch.equal(a, b) for a, b in zip(critic0, learner.loss.qvalue_network_params.values(True, True)))
+    learner.update(sample)
+    assert not all(torch.equal(a, b) for a, b in zip(actor0, learner.actor.parameters()))
+    assert learner.state_dict()["updates"] == 4

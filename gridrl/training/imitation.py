@@ -82,30 +82,31 @@ def pretrain_actor(
     lr: float,
     seed: int = 0,
 ) -> dict:
-    """Fit ``actor``'s deterministic action (tanh of the Gaussian's mean) to ``actions`` by mean squared
-    error, ``epochs`` passes of Adam over shuffled minibatches. Returns the MSE before and after (on all
-    rows), the row count and the seconds taken."""
+    """Fit ``actor`` to ``actions`` by maximum likelihood: ``epochs`` passes of Adam over shuffled minibatches
+    of the tanh-Gaussian's negative log-likelihood of each target (clipped to +-0.999), which fits the mean
+    and shrinks the exploration noise to the fit's error (the first collected actions then stay close to the
+    oracle's instead of scattering by the initial scale). Returns the mean squared error of the deterministic
+    action (tanh of the mean) before and after, on all rows, the row count and the seconds taken."""
     params = [p for p in actor.parameters() if p.requires_grad]
     optim = torch.optim.Adam(params, lr=lr)
     gen = torch.Generator().manual_seed(seed)
     n = observations.shape[0]
+    targets = actions.clamp(-0.999, 0.999)
     start = time.perf_counter()
 
-    def mse(obs: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-        out = actor(TensorDict({"observation": obs}, [obs.shape[0]]))["action"]
-        return torch.nn.functional.mse_loss(out, target)
+    def mse() -> float:
+        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+            out = actor(TensorDict({"observation": observations}, [n]))["action"]
+        return float(torch.nn.functional.mse_loss(out, actions))
 
-    with set_exploration_type(ExplorationType.DETERMINISTIC):
-        with torch.no_grad():
-            before = float(mse(observations, actions))
-        for _ in range(epochs):
-            order = torch.randperm(n, generator=gen)
-            for s in range(0, n, batch_size):
-                rows = order[s : s + batch_size]
-                loss = mse(observations[rows], actions[rows])
-                optim.zero_grad()
-                loss.backward()
-                optim.step()
-        with torch.no_grad():
-            after = float(mse(observations, actions))
-    return {"rows": n, "mse_before": before, "mse_after": after, "seconds": time.perf_counter() - start}
+    before = mse()
+    for _ in range(epochs):
+        order = torch.randperm(n, generator=gen)
+        for s in range(0, n, batch_size):
+            rows = order[s : s + batch_size]
+            dist = actor.get_dist(TensorDict({"observation": observations[rows]}, [len(rows)]))
+            loss = -dist.log_prob(targets[rows]).mean() / targets.shape[1]
+            optim.zero_grad()
+            loss.backward()
+            optim.step()
+    return {"rows": n, "mse_before": before, "mse_after": mse(), "seconds": time.perf_counter() - start}

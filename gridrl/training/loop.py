@@ -126,6 +126,8 @@ class Learner:
     optim: torch.optim.Optimizer
     average: PolicyAverage | None
     projection: ObservationProjection | None = None  # applied to transitions entering the replay buffer
+    actor_delay: int = 0  # the first this many updates train the critics only (after a warm start)
+    updates: int = 0
 
     @property
     def policy(self) -> torch.nn.Module:
@@ -135,7 +137,8 @@ class Learner:
     def update(self, sample: TensorDict) -> TensorDict:
         """One gradient step on every loss term, then the multiplier projection and both averages."""
         out = self.loss(sample)
-        total = sum(value for key, value in out.items() if key.startswith("loss_"))
+        frozen = ("loss_actor",) if self.updates < self.actor_delay else ()
+        total = sum(value for key, value in out.items() if key.startswith("loss_") and key not in frozen)
         self.optim.zero_grad()
         total.backward()
         self.optim.step()
@@ -143,6 +146,7 @@ class Learner:
         self.target_updater.step()
         if self.average is not None:
             self.average.update()
+        self.updates += 1
         return out.detach()
 
     def state_dict(self) -> dict:
@@ -151,6 +155,8 @@ class Learner:
             "optim": self.optim.state_dict(),
             "policy_average": self.average.actor.state_dict() if self.average is not None else None,
             "projection": self.projection.state_dict() if self.projection is not None else None,
+            "updates": self.updates,
+            "actor_delay": self.actor_delay,
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -161,6 +167,7 @@ class Learner:
             self.average.actor.load_state_dict(state["policy_average"])
         if self.projection is not None and state.get("projection") is not None:
             self.projection.load_state_dict(state["projection"])
+        self.updates, self.actor_delay = int(state.get("updates", 0)), int(state.get("actor_delay", 0))
 
 
 def make_learner(
@@ -389,6 +396,7 @@ def warm_start(cfg: DictConfig, setup: Setup) -> dict:
     )
     if setup.learner.average is not None:
         setup.learner.average.reset()
+    setup.learner.actor_delay = int(cfg.bc.critic_warmup_updates)
     print(
         f"behaviour cloning on {stats['rows']} oracle labels: action MSE {stats['mse_before']:.4f} -> "
         f"{stats['mse_after']:.4f} in {stats['seconds']:.0f} s"
