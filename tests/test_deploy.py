@@ -141,6 +141,16 @@ def test_validated_ensemble_never_executes_an_overflow_where_the_oracle_is_feasi
     assert any(not s.startswith("agent") for s in sources)  # untrained agents do need the fallback
 
 
+def test_validation_threads_change_no_decision(problem, tmp_path, test_split):
+    paths = [_save(tmp_path, problem, s) for s in (3, 4, 5)]
+    one, two = (EnsembleDecider.from_runs(problem, paths, validation_threads=t) for t in (1, 2))
+    assert EnsembleDecider.from_runs(problem, paths).validation_threads >= 1
+    for i in range(8):
+        a, b = one.decide(test_split[i]), two.decide(test_split[i])
+        assert (a.source, a.feasible) == (b.source, b.feasible)
+        assert np.array_equal(a.gen_setpoint_mw, b.gen_setpoint_mw) and a.loss_mw == b.loss_mw
+
+
 def test_bad_snapshots_are_refused(problem, tmp_path, test_split):
     decider = EnsembleDecider.from_runs(problem, [_save(tmp_path, problem, 6)], fallback="benchmark")
     row = {k: test_split[0][k].numpy().copy() for k in ("gen_setpoint_mw", "load_p_mw", "load_q_mvar", "hvdc_p_mw")}

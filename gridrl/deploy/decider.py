@@ -226,6 +226,10 @@ class Decision:
     timings_ms: dict[str, float] = field(default_factory=dict)
 
 
+#: a power flow below this many ms is validated on one thread (``EnsembleDecider(validation_threads=None)``)
+THREADED_PF_MS = 1.0
+
+
 class EnsembleDecider:
     """``decide(snapshot) -> Decision``: the best validated agent action, or a recorded fallback.
 
@@ -237,8 +241,9 @@ class EnsembleDecider:
             (1, n_actions) action; else ``CheckpointMismatchError`` names the agent and both layouts.
         fallback: ``"oracle"`` (``RedispatchOracle``, then the benchmark if the oracle fails) or ``"benchmark"``.
         objective: ``"loss_mw"`` or ``"production_cost_per_h"``: how feasible candidates are ranked.
-        validation_threads: threads of the one power flow that validates the proposals (default: the
-            machine's cores, at most one per proposal).
+        validation_threads: threads of the one power flow that validates the proposals (default: one
+            where a power flow of the grid takes under ``THREADED_PF_MS`` (starting and joining threads
+            then costs more than they save: ieee118), else the machine's cores, at most one per proposal).
     """
 
     def __init__(
@@ -259,7 +264,7 @@ class EnsembleDecider:
         self.problem, self.grid = problem, problem.grid
         self.policies = list(policies)
         self.fallback, self.objective = fallback, objective
-        self.validation_threads = int(validation_threads or os.cpu_count() or 1)
+        self.validation_threads = int(validation_threads or self._default_threads())
         self.oracle = oracle if oracle is not None or fallback != "oracle" else RedispatchOracle(problem)
         self.n_actions = self.grid.n_plant + len(self.grid.controllable_loads)
         self._check_policies()
@@ -271,6 +276,19 @@ class EnsembleDecider:
         unknown = sorted(set(self._action_modes) - set(ACTION_MODES))
         if unknown:
             raise CheckpointMismatchError(f"agents with unknown action_mode {unknown}; known: {list(ACTION_MODES)}")
+
+    def _default_threads(self) -> int:
+        cores = min(os.cpu_count() or 1, len(self.policies))
+        if cores == 1:
+            return 1
+        inputs = self.problem.engine.case_inputs(1)
+        self.problem.solve(inputs)  # the first call also builds the solver
+        times = []
+        for _ in range(3):  # the least of three: a busy machine inflates single timings
+            start = time.perf_counter()
+            self.problem.solve(inputs)
+            times.append(1e3 * (time.perf_counter() - start))
+        return 1 if min(times) < THREADED_PF_MS else cores
 
     def _check_policies(self) -> None:
         """Refuse, at construction, a policy made for another grid or layout (``CheckpointMismatchError``)."""
