@@ -34,6 +34,8 @@ bc:                       # beyond the paper: a behaviour-cloning warm start of 
   batch_size: 256
   lr: 1.0e-3
   critic_warmup_updates: 1000  # the first updates train the critics only, on the cloned policy's experience
+  weight: 1.0             # then every actor update adds weight x the squared distance of its actions to a batch
+                          #   of the labels (TD3+BC's term; 0: the warm start alone)
 
 hydra:
   searchpath:             # the bundled grid overlays ship inside the package

@@ -90,7 +90,8 @@ def test_train_with_a_warm_start_names_the_run_and_resumes_without_cloning_again
 
 
 def test_critic_warmup_updates_leave_the_actor_alone(tmp_path, grid, problem):
-    """With ``actor_delay`` N, the first N updates move the critics only; update N + 1 moves the actor."""
+    """With ``actor_delay`` N, the first N updates move the critics only; update N + 1 moves the actor, with the
+    imitation term when there are demonstrations."""
     from gridrl.training.builders import TRANSITION_KEYS
     from gridrl.training.loop import make_learner
 
@@ -107,6 +108,9 @@ def test_critic_warmup_updates_leave_the_actor_alone(tmp_path, grid, problem):
         learner.update(sample)
     assert all(torch.equal(a, b) for a, b in zip(actor0, learner.actor.parameters()))
     assert not all(torch.equal(a, b) for a, b in zip(critic0, learner.loss.qvalue_network_params.values(True, True)))
-    learner.update(sample)
+    learner.demonstrations = (sample["observation"], torch.zeros_like(sample["action"]))
+    learner.bc_weight = 1.0
+    out = learner.update(sample)
     assert not all(torch.equal(a, b) for a, b in zip(actor0, learner.actor.parameters()))
     assert learner.state_dict()["updates"] == 4
+    assert float(out["loss_bc"]) > 0  # the distance to the demonstrations enters the actor's update

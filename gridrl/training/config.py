@@ -146,6 +146,7 @@ def validate_config(cfg: DictConfig) -> None:
         check_integer(cfg, "bc.epochs", low=1)
         check_integer(cfg, "bc.batch_size", low=1)
         check_integer(cfg, "bc.critic_warmup_updates", low=0)
+        check_number(cfg, "bc.weight", low=0)
         check_number(cfg, "bc.lr", low=0, open_low=True)
 
 

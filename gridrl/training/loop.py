@@ -16,6 +16,7 @@ import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 from tqdm.auto import tqdm
 
 from gridrl.scenarios.dataset import DATASET_VERSION, DatasetConfig, grid_fingerprint, load_dataset, make_dataset
@@ -128,6 +129,9 @@ class Learner:
     projection: ObservationProjection | None = None  # applied to transitions entering the replay buffer
     actor_delay: int = 0  # the first this many updates train the critics only (after a warm start)
     updates: int = 0
+    demonstrations: tuple[torch.Tensor, torch.Tensor] | None = None  # (observations, actions) to stay close to
+    bc_weight: float = 0.0  # weight of the actor's squared distance to them in every update (TD3+BC's term)
+    bc_batch_size: int = 256
 
     @property
     def policy(self) -> torch.nn.Module:
@@ -139,6 +143,9 @@ class Learner:
         out = self.loss(sample)
         frozen = ("loss_actor",) if self.updates < self.actor_delay else ()
         total = sum(value for key, value in out.items() if key.startswith("loss_") and key not in frozen)
+        if self.demonstrations is not None and self.bc_weight > 0 and not frozen:
+            out.set("loss_bc", self.bc_weight * self._imitation_loss())
+            total = total + out["loss_bc"]
         self.optim.zero_grad()
         total.backward()
         self.optim.step()
@@ -148,6 +155,13 @@ class Learner:
             self.average.update()
         self.updates += 1
         return out.detach()
+
+    def _imitation_loss(self) -> torch.Tensor:
+        obs, actions = self.demonstrations
+        rows = torch.randint(obs.shape[0], (min(self.bc_batch_size, obs.shape[0]),))
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            taken = self.actor(TensorDict({"observation": obs[rows]}, [len(rows)]))["action"]
+        return torch.nn.functional.mse_loss(taken, actions[rows])
 
     def state_dict(self) -> dict:
         return {
@@ -380,11 +394,21 @@ def bc_split(cfg: DictConfig, problem: ControlProblem) -> TensorDict | None:
     return train_split
 
 
-def warm_start(cfg: DictConfig, setup: Setup) -> dict:
-    """Fit the actor to the oracle's labels of ``bc.dataset`` and restart the actor's average from it."""
-    obs, actions = oracle_demonstrations(
+def demonstrations(cfg: DictConfig, setup: Setup) -> tuple[torch.Tensor, torch.Tensor]:
+    """The oracle's labels of ``bc.dataset`` as (observations, actions), handed to the learner's ``bc.weight``
+    term (again on resume)."""
+    demos = oracle_demonstrations(
         setup.problem, setup.demonstrations, cfg.env.action_mode, name=f"config bc.dataset={cfg.bc.dataset!r}"
     )
+    learner = setup.learner
+    learner.demonstrations, learner.bc_weight = demos, float(cfg.bc.weight)
+    learner.bc_batch_size = int(cfg.bc.batch_size)
+    return demos
+
+
+def warm_start(cfg: DictConfig, setup: Setup, demos: tuple[torch.Tensor, torch.Tensor]) -> dict:
+    """Fit the actor to the demonstrations and restart the actor's average from it."""
+    obs, actions = demos
     stats = pretrain_actor(
         setup.learner.actor,
         obs,
@@ -431,8 +455,10 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
     setup = make_setup(cfg)
     learner, buffer = setup.learner, setup.buffer
     progress = restore(setup, resume, run_dir / CHECKPOINT) if resume is not None else Progress()
-    if setup.demonstrations is not None and resume is None:
-        progress.bc = warm_start(cfg, setup)
+    if setup.demonstrations is not None:
+        demos = demonstrations(cfg, setup)
+        if resume is None:
+            progress.bc = warm_start(cfg, setup, demos)
     total = int(cfg.collector.total_frames)
     collector = make_collector(
         setup.env_fn,
