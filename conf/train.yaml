@@ -28,14 +28,17 @@ dataset:
   cache_dir: ${hydra:runtime.cwd}/data/datasets
 checkpoint:
   save_buffer: true
-bc:                       # beyond the paper: a behaviour-cloning warm start of the actor (runs named <algo>_bc)
+bc:                       # beyond the paper: a behaviour-cloning warm start of the actor (runs named <algo>_bc);
+                          #   its runs collect with the cloned policy from the first step (no random warm-up)
   dataset: null           # a dataset whose train split has oracle labels (make_dataset.py ... oracle_train=true)
   epochs: 30              # passes of Adam over its feasible labels before the first env step
   batch_size: 256
   lr: 1.0e-3
   critic_warmup_updates: 1000  # the first updates train the critics only, on the cloned policy's experience
-  weight: 1.0             # then every actor update adds weight x the squared distance of its actions to a batch
-                          #   of the labels (TD3+BC's term; 0: the warm start alone)
+  weight: 100.0           # then every actor update adds weight x the squared distance of its actions to a batch
+                          #   of the labels (TD3+BC's term; 0: the warm start alone). The distance is about 1e-3
+                          #   per action where the actor's Q term is O(1): with weight 1, ieee118 seed 8 left the
+                          #   labels' support right after the critic warm-up (success 0.97 -> 0.38), with 100 not
 
 hydra:
   searchpath:             # the bundled grid overlays ship inside the package

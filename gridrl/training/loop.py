@@ -460,12 +460,14 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
         if resume is None:
             progress.bc = warm_start(cfg, setup, demos)
     total = int(cfg.collector.total_frames)
+    # random actions would only add overflows to a cloned policy's first experience
+    warmup_frames = 0 if setup.demonstrations is not None else int(cfg.collector.init_random_frames)
     collector = make_collector(
         setup.env_fn,
         learner.actor,
         cfg.collector,
         total_frames=max(total - progress.frames, 0),
-        init_random_frames=max(int(cfg.collector.init_random_frames) - progress.frames, 0),
+        init_random_frames=max(warmup_frames - progress.frames, 0),
         snapshot_state=resume.get("env") if resume else None,
         worker_env=partial(WorkerEnvFactory, setup.grid, cfg.env, setup.env_fn.keywords.get("dataset")),
         seed=int(cfg.seed),
@@ -487,7 +489,7 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
     last: dict = {}
     for batch in collector:
         bar.update(progress.collect(batch, buffer, learner.loss, cfg.algo.cost_estimate, learner.projection))
-        if len(buffer) >= int(cfg.optim.batch_size) and progress.frames >= int(cfg.collector.init_random_frames):
+        if len(buffer) >= int(cfg.optim.batch_size) and progress.frames >= warmup_frames:
             learner.optim.param_groups[0]["lr"] = annealed_lr(cfg, progress.frames, time.perf_counter() - start)
             for _ in range(max(1, int(round(float(cfg.optim.utd_ratio) * batch.numel())))):
                 out = learner.update(buffer.sample())
