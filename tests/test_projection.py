@@ -72,3 +72,51 @@ def test_ensemble_computes_a_shared_projection_once(problem):
         assert len(calls) == 2 and calls[0] is policies[0].projection and calls[1] is policies[2].projection
         for policy, proposal in zip(policies, proposals):
             assert torch.allclose(policy(obs), proposal, atol=1e-6)
+
+
+def test_report_policies_store_a_shared_projection_once(problem, tmp_path):
+    """Policies of the seeds of one preset share their projection: the report keeps it once, content-addressed,
+    for the .pt files and the ONNX copies, and loading puts it back (a tampered or missing copy is refused)."""
+    from gridrl.deploy import deterministic_policy, export_policy, policy_from_state, read_policy_file
+    from gridrl.deploy.policy import share_onnx_initializers, share_projection
+    from gridrl.training.builders import make_actor
+    from gridrl.training.checkpoint import CheckpointError, save_checkpoint
+
+    n_obs, n_act = observation_size(problem.grid), problem.grid.n_plant
+    basis = torch.linalg.qr(torch.randn(n_obs, 8, generator=torch.Generator().manual_seed(0)))[0]
+    obs = torch.randn(5, n_obs)
+    for seed in (1, 2):
+        torch.manual_seed(seed)
+        actor = make_actor(n_obs, n_act, [16], projection=8)
+        actor.module[0].module[0].basis.copy_(basis)
+        state = {
+            "actor": actor.state_dict(),
+            "meta": {"obs_size": n_obs, "n_actions": n_act},
+            "config": {"algo": {"hidden": [16], "activation": "relu", "observation_projection": 8}},
+        }
+        save_checkpoint(tmp_path / f"p{seed}.pt", share_projection(state, tmp_path))
+        assert not any(k.endswith("basis") for k in torch.load(tmp_path / f"p{seed}.pt", weights_only=True)["actor"])
+        policy, _ = policy_from_state(*reversed(read_policy_file(tmp_path / f"p{seed}.pt")))
+        with torch.no_grad():
+            assert torch.equal(policy(obs), deterministic_policy(actor, n_act)(obs))
+        pytest.importorskip("onnxruntime")
+        import onnxruntime as ort
+
+        onnx_file = export_policy(policy, tmp_path / f"p{seed}.onnx", n_obs, fmt="onnx")
+        whole = onnx_file.stat().st_size
+        share_onnx_initializers(onnx_file, min_elements=n_obs * 8)
+        assert onnx_file.stat().st_size < whole - 0.9 * basis.numel() * 4  # the basis left the model file
+        served = ort.InferenceSession(str(onnx_file)).run(None, {"observation": obs.numpy()})[0]
+        with torch.no_grad():
+            assert abs(served - policy(obs).numpy()).max() < 1e-5
+    assert len(list((tmp_path / "shared").glob("projection_*.pt"))) == 1
+    assert len(list((tmp_path / "shared").glob("*.bin"))) == 1
+    shared = next((tmp_path / "shared").glob("projection_*.pt"))
+    part = torch.load(shared, weights_only=True)
+    part["tensors"]["basis"][0, 0] += 1.0
+    save_checkpoint(shared, part)
+    with pytest.raises(CheckpointError, match="does not match the sha256"):
+        read_policy_file(tmp_path / "p1.pt")
+    shared.unlink()
+    with pytest.raises(CheckpointError, match="its shared observation projection .* is missing"):
+        read_policy_file(tmp_path / "p2.pt")

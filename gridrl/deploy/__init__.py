@@ -14,6 +14,8 @@ from gridrl.deploy.policy import (
     policy_from_state,
     quantize_policy,
     read_policy_file,
+    share_onnx_initializers,
+    share_projection,
 )
 
 __all__ = [
@@ -29,4 +31,6 @@ __all__ = [
     "policy_from_state",
     "quantize_policy",
     "read_policy_file",
+    "share_onnx_initializers",
+    "share_projection",
 ]

@@ -22,6 +22,8 @@ from gridrl.deploy import (
     half_weights,
     policy_from_state,
     read_policy_file,
+    share_onnx_initializers,
+    share_projection,
 )
 from gridrl.envs import observation_vector
 from gridrl.errors import InputError
@@ -462,15 +464,15 @@ def _save_policies(folder: Path, agents_files: list, observations: torch.Tensor,
     folder.mkdir(parents=True, exist_ok=True)
     for agent, (path, state) in agents_files:
         name = f"{agent['algo']}_seed{agent['seed']}"
-        save_checkpoint(
-            folder / f"{name}.pt", {"actor": state["actor"], "meta": state["meta"], "config": state["config"]}
-        )
+        plain = {"actor": state["actor"], "meta": state["meta"], "config": state["config"]}
+        save_checkpoint(folder / f"{name}.pt", share_projection(plain, folder))
         try:
             import onnxruntime as ort
         except ImportError:
             continue
         policy, meta = policy_from_state(state, path)
         onnx_path = export_policy(policy, folder / f"{name}.onnx", int(meta["obs_size"]), fmt="onnx", half=half)
+        share_onnx_initializers(onnx_path)
         obs = observations
         served = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"]).run(
             None, {"observation": obs.numpy()}
