@@ -329,14 +329,14 @@ class Setup:
     buffer: object
     meta: dict
     config: dict
-    demonstrations: TensorDict | None = None  # the train split of ``bc.dataset`` (oracle labels)
+    bc_data: TensorDict | None = None  # the train split of ``bc.dataset`` (oracle labels)
 
 
 def make_setup(cfg: DictConfig) -> Setup:
     grid = grid_from_cfg(cfg.grid)
     problem = ControlProblem(grid, freq_tolerance_hz=float(cfg.env.freq_tolerance_hz))
     check_reward_offset(cfg, problem)
-    demonstrations = bc_split(cfg, problem)
+    bc_data = bc_split(cfg, problem)
     test, _ = eval_dataset(cfg, grid, problem)
     train_data = load_dataset(cfg.dataset.path)[0] if cfg.dataset.path and cfg.dataset.train_from_dataset else None
     env_fn = partial(make_train_env, grid, problem, cfg.env, dataset=train_data, seed=int(cfg.seed))
@@ -362,7 +362,7 @@ def make_setup(cfg: DictConfig) -> Setup:
         "fingerprint": grid_fingerprint(problem),
         "obs_size": obs_size,
         "n_actions": n_actions,
-        "algo": cfg.algo.name + ("_bc" if demonstrations is not None else ""),
+        "algo": cfg.algo.name + ("_bc" if bc_data is not None else ""),
         "seed": int(cfg.seed),
         "action_mode": cfg.env.action_mode,
     }
@@ -375,7 +375,7 @@ def make_setup(cfg: DictConfig) -> Setup:
         make_replay_buffer(cfg.buffer, cfg.optim.batch_size),
         meta,
         config,
-        demonstrations,
+        bc_data,
     )
 
 
@@ -394,11 +394,11 @@ def bc_split(cfg: DictConfig, problem: ControlProblem) -> TensorDict | None:
     return train_split
 
 
-def demonstrations(cfg: DictConfig, setup: Setup) -> tuple[torch.Tensor, torch.Tensor]:
+def attach_demonstrations(cfg: DictConfig, setup: Setup) -> tuple[torch.Tensor, torch.Tensor]:
     """The oracle's labels of ``bc.dataset`` as (observations, actions), handed to the learner's ``bc.weight``
     term (again on resume)."""
     demos = oracle_demonstrations(
-        setup.problem, setup.demonstrations, cfg.env.action_mode, name=f"config bc.dataset={cfg.bc.dataset!r}"
+        setup.problem, setup.bc_data, cfg.env.action_mode, name=f"config bc.dataset={cfg.bc.dataset!r}"
     )
     learner = setup.learner
     learner.demonstrations, learner.bc_weight = demos, float(cfg.bc.weight)
@@ -455,13 +455,13 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
     setup = make_setup(cfg)
     learner, buffer = setup.learner, setup.buffer
     progress = restore(setup, resume, run_dir / CHECKPOINT) if resume is not None else Progress()
-    if setup.demonstrations is not None:
-        demos = demonstrations(cfg, setup)
+    if setup.bc_data is not None:
+        demos = attach_demonstrations(cfg, setup)
         if resume is None:
             progress.bc = warm_start(cfg, setup, demos)
     total = int(cfg.collector.total_frames)
     # random actions would only add overflows to a cloned policy's first experience
-    warmup_frames = 0 if setup.demonstrations is not None else int(cfg.collector.init_random_frames)
+    warmup_frames = 0 if setup.bc_data is not None else int(cfg.collector.init_random_frames)
     collector = make_collector(
         setup.env_fn,
         learner.actor,
