@@ -26,6 +26,7 @@ def main(cfg: DictConfig) -> None:
         max_snapshots=cfg.max_snapshots,
         dataset_path=to_absolute_path(str(cfg.dataset)) if cfg.dataset else None,
         policy_dtype=str(cfg.policy_dtype),
+        save_policies=bool(cfg.save_policies),
         command="python recipes/evaluate.py " + " ".join(sys.argv[1:]),
     )
     print((out / "report.md").read_text())
