@@ -105,30 +105,33 @@ def main() -> None:
     print(f"{os.cpu_count()} CPUs; load average at the start {load():.2f}\n")
     if "dataset" not in args.skip:
         print(f"datasets on {args.grid}, {args.snapshots} snapshots (benchmark labels)")
-        print("| executor | workers | snapshots/s (wall) | ratio | snapshots/s (solving) | wall s | load |")
-        print("|---|---|---|---|---|---|---|")
-        base = None
-        for executor, workers in (("local", 1), ("local", 2), ("ray", 2)):
-            r = dataset(args.grid, executor, workers, args.snapshots)
-            base = base or r["snapshots_per_s"]
-            print(
-                f"| {executor} | {workers} | {r['snapshots_per_s']:,.0f} | {r['snapshots_per_s'] / base:.2f} | "
-                f"{r['solve_per_s']:,.0f} | {r['wall_s']:.1f} | {r['load']:.2f} |",
-                flush=True,
-            )
+        table(
+            "| executor | workers | snapshots/s (wall) | ratio | snapshots/s (solving) | wall s | load |",
+            (("local", 1), ("local", 2), ("ray", 2)),
+            lambda executor, workers: dataset(args.grid, executor, workers, args.snapshots),
+            "snapshots_per_s",
+            lambda r: f"{r['solve_per_s']:,.0f} | {r['wall_s']:.1f} | {r['load']:.2f}",
+        )
     if "collection" not in args.skip:
         print(f"\ncollection on {args.grid}, {args.frames} env steps (after the first batch)")
-        print("| collector | workers | env steps/s | ratio | wall s (start-up s) | load |")
-        print("|---|---|---|---|---|---|")
-        base = None
-        for backend, workers in CASES:
-            r = collection(args.grid, backend, workers, args.frames)
-            base = base or r["steps_per_s"]
-            print(
-                f"| {backend} | {workers} | {r['steps_per_s']:,.0f} | {r['steps_per_s'] / base:.2f} | "
-                f"{r['wall_s']:.1f} ({r['startup_s']:.1f}) | {r['load']:.2f} |",
-                flush=True,
-            )
+        table(
+            "| collector | workers | env steps/s | ratio | wall s (start-up s) | load |",
+            CASES,
+            lambda backend, workers: collection(args.grid, backend, workers, args.frames),
+            "steps_per_s",
+            lambda r: f"{r['wall_s']:.1f} ({r['startup_s']:.1f}) | {r['load']:.2f}",
+        )
+
+
+def table(header: str, cases, measure, rate: str, rest) -> None:
+    """One markdown row per (name, workers) case: its ``rate`` and the ratio to the first case's, then ``rest(r)``."""
+    print(header)
+    print("|" + "---|" * (header.count("|") - 1))
+    base = None
+    for name, workers in cases:
+        r = measure(name, workers)
+        base = base or r[rate]
+        print(f"| {name} | {workers} | {r[rate]:,.0f} | {r[rate] / base:.2f} | {rest(r)} |", flush=True)
 
 
 if __name__ == "__main__":
