@@ -1,10 +1,11 @@
 """Behaviour cloning from the oracle's labels: an optional warm start of the actor (beyond the paper).
 
 ``bc.dataset`` names a dataset whose train split carries oracle labels (``recipes/make_dataset.py ...
-oracle_train=true``). Before the first env step the actor is fitted by least squares to the actions that
+oracle_train=true``). Before the first env step the actor is fitted by maximum likelihood to the actions that
 reproduce the oracle's feasible re-dispatches (``redispatch_action``), on the observations the env gives
-for those snapshots; SSAC (or SAC) then trains as usual from there. Runs with a warm start are named
-``<algo>_bc`` so that reports keep them beside the pure ones, never in their place.
+for those snapshots; SSAC (or SAC) then trains from there, the critics alone for ``bc.critic_warmup_updates``
+and the actor with ``bc.weight`` x its squared distance to the labels (``gridrl.training.loop.Learner``). Runs
+with a warm start are named ``<algo>_bc`` so that reports keep them beside the pure ones, never in their place.
 """
 
 from __future__ import annotations
