@@ -10,6 +10,7 @@ from gridrl.deploy import (
     EnsembleDecider,
     Snapshot,
     SnapshotError,
+    StackedPolicies,
     deterministic_policy,
     export_policy,
     load_policy,
@@ -149,6 +150,31 @@ def test_validation_threads_change_no_decision(problem, tmp_path, test_split):
         a, b = one.decide(test_split[i]), two.decide(test_split[i])
         assert (a.source, a.feasible) == (b.source, b.feasible)
         assert np.array_equal(a.gen_setpoint_mw, b.gen_setpoint_mw) and a.loss_mw == b.loss_mw
+
+
+def test_stacked_ensemble_forward_matches_each_policy(problem, tmp_path, test_split):
+    """Agents of one architecture run as one batched forward pass (StackedPolicies): the same actions as
+    their own forward passes, hence the same decisions; other ensembles are evaluated one by one."""
+    grid = problem.grid
+    policies = [deterministic_policy(_actor(grid, s), grid.n_plant) for s in (3, 4, 5)]
+    stack = StackedPolicies.of(policies)
+    obs = torch.randn(16, observation_size(grid))
+    with torch.no_grad():
+        together = stack(obs)
+        assert together.shape == (3, 16, grid.n_plant)
+        for k, policy in enumerate(policies):
+            torch.testing.assert_close(together[k], policy(obs), atol=1e-6, rtol=0)
+    torch.manual_seed(0)
+    wider = deterministic_policy(make_actor(observation_size(grid), grid.n_plant, [48, 32]), grid.n_plant)
+    assert StackedPolicies.of([*policies, wider]) is None
+    assert StackedPolicies.of([*policies, quantize_policy(policies[0])]) is None
+    paths = [_save(tmp_path, problem, s) for s in (3, 4, 5)]
+    stacked, one_by_one = (EnsembleDecider.from_runs(problem, paths) for _ in range(2))
+    one_by_one._stack = None
+    assert stacked._stack is not None
+    for i in range(8):
+        a, b = stacked.decide(test_split[i]), one_by_one.decide(test_split[i])
+        assert a.source == b.source and np.allclose(a.gen_setpoint_mw, b.gen_setpoint_mw, atol=1e-3)
 
 
 def test_bad_snapshots_are_refused(problem, tmp_path, test_split):

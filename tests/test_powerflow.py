@@ -475,6 +475,65 @@ def test_batch_equals_row_by_row(ieee39, n_threads, primary):
     _assert_results_equal(together, engine.solve(inputs))
 
 
+@pytest.mark.parametrize("primary", [True, False])
+def test_chord_newton_reaches_the_full_newton_state(ieee39, primary):
+    """The chord method (one factorisation per row) stops at the same tolerance as full Newton; rows it
+    cannot bring there within max_iter are solved again with full Newton, and a row diverged under
+    both stays flagged."""
+    rng = np.random.default_rng(5)
+    full = PowerFlowEngine(ieee39, primary_response=primary, newton="full", max_iter=6)
+    chord = PowerFlowEngine(ieee39, primary_response=primary, newton="chord", max_iter=6)
+    assert not full.chord and chord.chord
+    inputs = full.case_inputs(8)
+    inputs.load_p_mw *= rng.uniform(0.9, 1.1, size=inputs.load_p_mw.shape)
+    inputs.gen_p_mw *= rng.uniform(0.9, 1.05, size=inputs.gen_p_mw.shape)
+    inputs.branch_outage[::3] = rng.choice(non_islanding_branches(ieee39), size=len(inputs.branch_outage[::3]))
+    inputs.load_p_mw[5] *= 10  # diverges under both
+    inputs.load_q_mvar[5] *= 10
+    reference = full.solve(inputs)
+    # from the flat start, 6 chord iterations do not reach 1e-8 where 4 full ones do: the retry is exercised
+    alone = chord._solve_rows(inputs, chord.v_init, 1, chord=True)
+    assert not alone.converged[reference.converged].any()
+    retried = chord.solve(inputs)
+    _assert_results_equal(reference, retried)
+    # warm-started from a solved state, chord converges on its own, to the same state within the tolerance
+    loose = PowerFlowEngine(ieee39, primary_response=primary, newton="chord")
+    v = reference.bus_vm_pu[0] * np.exp(1j * np.deg2rad(reference.bus_va_deg[0]))
+    warm = loose.solve(inputs, v_start=v)
+    np.testing.assert_array_equal(warm.converged, reference.converged)
+    ok = reference.converged
+    np.testing.assert_allclose(warm.bus_vm_pu[ok], reference.bus_vm_pu[ok], atol=1e-7)
+    np.testing.assert_allclose(warm.loss_mw[ok], reference.loss_mw[ok], atol=1e-5)
+    with pytest.raises(ValueError, match="newton must be one of"):
+        PowerFlowEngine(ieee39, newton="quasi")
+
+
+@pytest.mark.parametrize("outage", [False, True])
+def test_dc_warm_start_reaches_the_same_state_in_fewer_iterations(ieee39, outage):
+    """Re-dispatch rows started from a solved state moved by the DC response to their mean injection change
+    (``dc_warm_start``) converge to the state a start from the solved state itself gives, in fewer chord
+    iterations."""
+    engine = PowerFlowEngine(ieee39, newton="chord")
+    before = engine.case_inputs(1)
+    if outage:
+        before.branch_outage[:] = non_islanding_branches(ieee39)[3]
+    solved = engine.solve(before)
+    rng = np.random.default_rng(11)
+    after = engine.case_inputs(4)
+    after.branch_outage[:] = before.branch_outage[0]
+    pg = before.gen_p_mw[0]
+    shift = rng.uniform(-0.15, 0.15, size=(4, ieee39.n_gen)) * pg  # a large re-dispatch, balanced per row
+    after.gen_p_mw[:] = pg + shift - shift.sum(axis=1, keepdims=True) * pg / pg.sum()
+    v_solved = solved.bus_vm_pu[0] * np.exp(1j * np.deg2rad(solved.bus_va_deg[0]))
+    plain = engine.solve(after, v_start=v_solved)
+    dc = engine.solve(after, v_start=engine.dc_warm_start(solved, after))
+    assert plain.converged.all() and dc.converged.all()
+    np.testing.assert_allclose(dc.bus_vm_pu, plain.bus_vm_pu, atol=1e-7)
+    np.testing.assert_allclose(dc.bus_va_deg, plain.bus_va_deg, atol=1e-5)
+    np.testing.assert_allclose(dc.loss_mw, plain.loss_mw, atol=1e-5)
+    assert dc.n_iter.mean() < plain.n_iter.mean()
+
+
 def test_outage_does_not_leak_into_later_calls(ieee39):
     engine = PowerFlowEngine(ieee39)
     clean = engine.solve(engine.case_inputs(2))

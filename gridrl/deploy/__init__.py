@@ -7,6 +7,7 @@ policies out of training runs."""
 from gridrl.deploy.decider import Decision, EnsembleDecider, Snapshot, SnapshotError
 from gridrl.deploy.policy import (
     DeterministicPolicy,
+    StackedPolicies,
     deterministic_policy,
     export_policy,
     half_weights,
@@ -24,6 +25,7 @@ __all__ = [
     "Snapshot",
     "SnapshotError",
     "DeterministicPolicy",
+    "StackedPolicies",
     "deterministic_policy",
     "export_policy",
     "half_weights",

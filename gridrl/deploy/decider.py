@@ -15,7 +15,13 @@ import numpy as np
 import torch
 
 # check_layout and its error come through gridrl.deploy.policy, so that where they live is decided in one place
-from gridrl.deploy.policy import CheckpointMismatchError, DeterministicPolicy, check_layout, load_policy
+from gridrl.deploy.policy import (
+    CheckpointMismatchError,
+    DeterministicPolicy,
+    StackedPolicies,
+    check_layout,
+    load_policy,
+)
 from gridrl.envs import apply_redispatch, observation_size, observation_vector
 from gridrl.envs.frequency_env import ACTION_MODES, production_cost_per_h
 from gridrl.errors import InputError
@@ -23,7 +29,7 @@ from gridrl.grid import Grid
 from gridrl.powerflow import PowerFlowInputs, PowerFlowResult
 from gridrl.scenarios.dataset import grid_fingerprint
 from gridrl.scenarios.oracle import RedispatchOracle
-from gridrl.scenarios.problem import LIMIT_TOLERANCE_MW, ControlProblem, complex_voltage
+from gridrl.scenarios.problem import LIMIT_TOLERANCE_MW, ControlProblem
 
 ARRAY_FIELDS = ("gen_setpoint_mw", "load_p_mw", "load_q_mvar", "hvdc_p_mw")
 
@@ -269,6 +275,8 @@ class EnsembleDecider:
         self.n_actions = self.grid.n_plant + len(self.grid.controllable_loads)
         self._check_policies()
         self._projection_of = _shared_projections(self.policies)
+        # one batched forward pass for all, where they share their projection (or have none) and an architecture
+        self._stack = StackedPolicies.of(self.policies) if len(set(self._projection_of)) == 1 else None
         # how each agent's action maps to setpoints (its training env's action_mode; eq. 18 by default)
         self._action_modes = np.array(
             [(getattr(p, "meta", None) or {}).get("action_mode", "reserve_share") for p in self.policies]
@@ -351,6 +359,9 @@ class EnsembleDecider:
 
     def _propose(self, obs: torch.Tensor) -> list[torch.Tensor]:
         """Every policy's action on ``obs``; a projection that several policies share is computed once."""
+        if self._stack is not None:
+            first = self._projection_of[0]
+            return list(self._stack(obs if first is None else self.policies[first].projection(obs)))
         features: dict[int, torch.Tensor] = {}
         actions = []
         for policy, first in zip(self.policies, self._projection_of):
@@ -426,9 +437,13 @@ class EnsembleDecider:
                 imbalance_mw=np.repeat(post.primary_response_mw, m),
                 mode=self._action_modes[valid],
             )
-            # warm-started from the snapshot's own state, the proposals on parallel threads
+            # warm-started from the snapshot's own state moved by the DC response to the proposals' mean
+            # change of injections, the proposals on parallel threads
+            inputs = snap.inputs(setpoints, shed)
             res = self.problem.solve(
-                snap.inputs(setpoints, shed), v_start=complex_voltage(post), n_threads=min(m, self.validation_threads)
+                inputs,
+                v_start=self.problem.engine.dc_warm_start(post, inputs),
+                n_threads=min(m, self.validation_threads),
             )
             ok, count = self._feasible(res, setpoints)
             score = self._objective(res)

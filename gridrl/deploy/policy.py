@@ -14,7 +14,7 @@ from torch import nn
 from gridrl.envs import observation_size
 from gridrl.scenarios.dataset import grid_fingerprint
 from gridrl.scenarios.problem import ControlProblem
-from gridrl.training.builders import make_actor
+from gridrl.training.builders import NormalizedMLP, make_actor
 from gridrl.training.checkpoint import (
     POLICY_FILE,
     CheckpointError,
@@ -64,6 +64,78 @@ class DeterministicPolicy(nn.Module):
     def act_on_features(self, features: torch.Tensor) -> torch.Tensor:
         """The action from already projected (B, n_components) features: ``forward`` without the projection."""
         return torch.tanh(self.mlp[1:](features)[..., : self.n_actions])
+
+
+#: elementwise activations a stacked ensemble applies as they are (``builders.ACTIVATIONS``)
+_ELEMENTWISE = (nn.ReLU, nn.Tanh, nn.ELU)
+
+
+def _mlp_layers(policy) -> tuple[NormalizedMLP, list[nn.Module]] | None:
+    """The standardising MLP behind a policy's (optional) projection and its layers, or None where the
+    policy is not a float ``DeterministicPolicy`` of linear layers and elementwise activations (a
+    quantised copy, a foreign module)."""
+    if not isinstance(policy, DeterministicPolicy):
+        return None
+    mlp = policy.mlp[1] if policy.projection is not None and len(policy.mlp) == 2 else policy.mlp
+    if not isinstance(mlp, NormalizedMLP) or not isinstance(mlp.mlp, nn.Sequential):
+        return None
+    layers = list(mlp.mlp)
+    if not all(type(m) is nn.Linear or isinstance(m, _ELEMENTWISE) for m in layers):
+        return None
+    return mlp, layers
+
+
+class StackedPolicies(nn.Module):
+    """K policies of one architecture as one module: (B, d) -> (K, B, n_actions), one batched matrix product
+    per layer instead of K small ones (at batch 1 a forward pass is mostly per-operation overhead: five
+    ieee118 agents 0.8 -> 0.2 ms). ``d`` is the observation, or the shared projection's features where the
+    policies have one (``DeterministicPolicy.act_on_features``). The same numbers as each policy's own
+    forward, up to float32 summation order. Build with ``StackedPolicies.of(policies)``."""
+
+    def __init__(self, normalizers: list[NormalizedMLP], layers: list[list[nn.Module]], n_actions: int):
+        super().__init__()
+        self.n_actions = int(n_actions)
+        self.register_buffer("obs_mean", torch.stack([m.obs_mean for m in normalizers])[:, None])
+        self.register_buffer("obs_std", torch.stack([m.obs_std for m in normalizers])[:, None])
+        self.weights, self.biases, self.activations = nn.ParameterList(), nn.ParameterList(), []
+        for position, first in enumerate(layers[0]):
+            if isinstance(first, nn.Linear):
+                w = torch.stack([ls[position].weight.detach().float().transpose(0, 1) for ls in layers])
+                b = torch.stack([ls[position].bias.detach().float()[None] for ls in layers])
+                self.weights.append(nn.Parameter(w.contiguous(), requires_grad=False))
+                self.biases.append(nn.Parameter(b, requires_grad=False))
+                self.activations.append(None)
+            else:
+                self.activations[-1] = first
+
+    @classmethod
+    def of(cls, policies) -> StackedPolicies | None:
+        """The stack of ``policies``, or None where they are not all float ``DeterministicPolicy`` MLPs with
+        the same layer shapes, activations and action width (then each is evaluated on its own)."""
+        parts = [_mlp_layers(p) for p in policies]
+        if not policies or any(part is None for part in parts):
+            return None
+        signature = lambda layers: [  # noqa: E731
+            (type(m), tuple(m.weight.shape) if isinstance(m, nn.Linear) else None, getattr(m, "alpha", None))
+            for m in layers
+        ]
+        first = signature(parts[0][1])
+        n_actions = {p.n_actions for p in policies}
+        if len(n_actions) != 1 or any(signature(layers) != first for _, layers in parts):
+            return None
+        if not isinstance(parts[0][1][0], nn.Linear) or any(
+            m.bias is None for _, ls in parts for m in ls if isinstance(m, nn.Linear)
+        ):
+            return None
+        return cls([m for m, _ in parts], [layers for _, layers in parts], n_actions.pop())
+
+    def forward(self, features: torch.Tensor) -> torch.Tensor:
+        x = (features[None] - self.obs_mean) / self.obs_std
+        for w, b, act in zip(self.weights, self.biases, self.activations):
+            x = torch.baddbmm(b, x, w)
+            if act is not None:
+                x = act(x)
+        return torch.tanh(x[..., : self.n_actions])
 
 
 def deterministic_policy(actor, n_actions: int) -> DeterministicPolicy:

@@ -7,6 +7,7 @@ Everything is indexed in the case file's row order (bus rows, gen rows, branch r
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -311,12 +312,14 @@ class Grid:
         beyond = (sp < self.gen_p_min_mw - LIMIT_TOLERANCE_MW) | (sp > self.gen_p_max_mw + LIMIT_TOLERANCE_MW)
         return beyond & self.gen_in_service
 
-    @property
+    @cached_property
     def plant_of_gen(self) -> np.ndarray:
-        """(n_gen,) plant index of each generator."""
+        """(n_gen,) plant index of each generator, -1 for a unit in no plant (read-only; kept: eq. 18 reads it
+        on every step)."""
         out = np.full(self.n_gen, -1, dtype=np.int64)
         for k, gens in enumerate(self.plants):
             out[gens] = k
+        out.setflags(write=False)
         return out
 
     def bus_row(self, bus_numbers) -> np.ndarray:

@@ -11,7 +11,10 @@ HVDC infeeds are fixed active injections (lightsim2grid static generators), not 
 converter's own dynamics play no part in the problem and blocking is a change of that injection.
 
 The solver is lightsim2grid's Newton-Raphson (KLU) through ``ScenarioSweepCPP``, which solves many
-rows (snapshots) in one call on ``n_threads`` OS threads; a single solve is a one-row batch.
+rows (snapshots) in one call on ``n_threads`` OS threads; a single solve is a one-row batch. On large
+grids its chord variant (the Jacobian factorised once per row, then reused) is the default: the
+factorisation dominates an iteration there, and the rows it does not bring to the tolerance are solved
+again with the full Newton method, so a row is flagged diverged only where full Newton fails too.
 """
 
 from __future__ import annotations
@@ -20,15 +23,24 @@ import warnings
 from dataclasses import dataclass, fields
 
 import numpy as np
-from scipy.sparse import csr_matrix
+from scipy.sparse import csr_matrix, diags
+from scipy.sparse.linalg import splu
 
 from gridrl.grid import Grid
-from gridrl.grid.matpower import BS, BUS_TYPE, GS, REF_BUS_TYPE, SHIFT, TAP, VA, VM
+from gridrl.grid.matpower import BR_X, BS, BUS_TYPE, GS, REF_BUS_TYPE, SHIFT, TAP, VA, VM
 
 with warnings.catch_warnings():
     warnings.simplefilter("ignore")
-    from lightsim2grid.lightsim2grid_cpp import ScenarioSweepCPP
+    from lightsim2grid.lightsim2grid_cpp import NR_KLU, RefactorPolicyType, ScenarioSweepCPP
     from lightsim2grid.network import init_from_matpower
+
+
+#: ``newton="auto"`` takes the chord method from this many buses on. Measured one row warm-started
+#: (``benchmarks/powerflow.py``): ACTIVSg2000 5.2 -> 3.0 ms (6.8 chord iterations for 3 full ones),
+#: case118 0.16 -> 0.15 ms, case39 0.19 -> 0.24 ms cold-started (8-13 cheap iterations cost more than
+#: 4 factorisations of a small Jacobian).
+CHORD_MIN_BUSES = 1000
+NEWTON_METHODS = ("auto", "full", "chord")
 
 
 @dataclass
@@ -115,12 +127,25 @@ class PowerFlowEngine:
         tol: Newton mismatch tolerance (p.u.). max_iter: Newton iteration cap.
         primary_response: False gives a single-slack power flow on the case's reference bus
             (used to cross-check against other engines).
+        newton: ``"full"`` (the Jacobian refactorised every iteration), ``"chord"`` (factorised once
+            per row; rows that do not reach ``tol`` within ``max_iter`` are solved again with
+            ``"full"``) or ``"auto"`` (chord from ``CHORD_MIN_BUSES`` buses on). Both stop at the
+            same mismatch tolerance: the states agree to it.
     """
 
     def __init__(
-        self, grid: Grid, n_threads: int = 1, tol: float = 1e-8, max_iter: int = 20, primary_response: bool = True
+        self,
+        grid: Grid,
+        n_threads: int = 1,
+        tol: float = 1e-8,
+        max_iter: int = 20,
+        primary_response: bool = True,
+        newton: str = "auto",
     ):
+        if newton not in NEWTON_METHODS:
+            raise ValueError(f"newton must be one of {list(NEWTON_METHODS)}, got {newton!r}")
         self.grid = grid
+        self.chord = newton == "chord" or (newton == "auto" and grid.n_bus >= CHORD_MIN_BUSES)
         self.n_threads = int(n_threads)
         self.tol = float(tol)
         self.max_iter = int(max_iter)
@@ -168,6 +193,9 @@ class PowerFlowEngine:
         ends = np.concatenate([grid.branch_from_bus, grid.branch_to_bus])
         self._bus_incidence = csr_matrix((np.ones(2 * n_br), (ends, np.arange(2 * n_br))), shape=(grid.n_bus, 2 * n_br))
         self._case_of_sweep_branch = np.argsort(self._sweep_order)  # case row -> position in the sweep's order
+        self._dc_lu: dict[int, object] = {}  # outage -> LU of the reduced DC susceptance matrix (dc_warm_start)
+        self._gen_bus = grid.gen_bus
+        self._hvdc_bus = hvdc_bus.astype(np.int64)
         self._shunt_g_mw = case.bus[:, GS]
         self._shunt_b_mvar = case.bus[:, BS]
         self._gen_on = grid.gen_in_service
@@ -176,10 +204,18 @@ class PowerFlowEngine:
         ref = np.flatnonzero(case.bus[:, BUS_TYPE] == REF_BUS_TYPE)
         v0[ref] = case.bus[ref, VM] * np.exp(1j * np.deg2rad(case.bus[ref, VA]))
         self._ref_row, self._ref_va_deg = int(ref[0]), float(case.bus[ref[0], VA])
+        self._dc_keep = np.flatnonzero(np.arange(grid.n_bus) != self._ref_row)
+        if primary_response:  # each bus's share of a mismatch: its units' droop and its loads' damping
+            share = np.bincount(grid.gen_bus, self.beta_gen_mw_per_hz, grid.n_bus)
+            share += np.bincount(grid.load_bus, self.beta_load_mw_per_hz, grid.n_bus)
+            self._slack_share_of_bus = share / share.sum()
+        else:
+            self._slack_share_of_bus = np.eye(grid.n_bus)[self._ref_row]
         self._v_flat = v0
         self.v_init = v0.copy()
-        self._sweeps: dict[int, ScenarioSweepCPP] = {}
-        self._sweep_masks: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # contingencies last set on each sweep
+        # batched solvers by (rows, chord), and the contingencies last set on each
+        self._sweeps: dict[tuple[int, bool], ScenarioSweepCPP] = {}
+        self._sweep_masks: dict[tuple[int, bool], tuple[np.ndarray, np.ndarray]] = {}
 
     # ------------------------------------------------------------------ inputs
     def case_inputs(self, batch_size: int = 1) -> PowerFlowInputs:
@@ -215,6 +251,62 @@ class PowerFlowEngine:
                 f"or -1 (none), got dtype {outage.dtype}, values {np.unique(outage)[:10].tolist()}"
             )
 
+    # ------------------------------------------------------------------ warm start
+    def dc_warm_start(self, result: PowerFlowResult, inputs: PowerFlowInputs) -> np.ndarray:
+        """(n_bus,) complex voltages to start ``inputs``' rows from: ``result``'s first row (a solved state of
+        the rows' topology, the first row's outage: e.g. a snapshot before its re-dispatch) with its angles
+        moved by the DC power-flow response to the rows' mean change of net bus injection (their setpoints,
+        demand and HVDC against the solved injections, what that leaves unbalanced shared as the distributed
+        slack shares it). Only a starting point: the
+        rows are solved to the same tolerance from it, in fewer iterations when the change is large
+        (ACTIVSg2000 re-dispatch proposals: 14 -> 9 chord iterations). One sparse solve; the reduced
+        susceptance matrix is factorised once per outage."""
+        g = self.grid
+        outage = int(inputs.branch_outage[0])
+        if outage not in self._dc_lu:
+            if len(self._dc_lu) > 8:
+                self._dc_lu.clear()
+            self._dc_lu[outage] = self._dc_factor(outage)
+        lu = self._dc_lu[outage]
+        angle = np.deg2rad(result.bus_va_deg[0])
+        if lu is None:
+            return (result.bus_vm_pu[0] * np.exp(1j * angle)).astype(np.complex128)
+        n = g.n_bus
+        new = (
+            np.bincount(self._gen_bus, np.where(self._gen_on, inputs.gen_p_mw, 0.0).mean(axis=0), n)
+            - np.bincount(g.load_bus, inputs.load_p_mw.mean(axis=0), n)
+            + np.bincount(self._hvdc_bus, inputs.hvdc_p_mw.mean(axis=0), n)
+        )
+        change = new - result.bus_p_inj_mw[0]
+        change -= change.sum() * self._slack_share_of_bus  # what the rows leave unbalanced, the slack takes
+        change_pu = change / g.base_mva
+        keep = self._dc_keep
+        angle[keep] += lu.solve(change_pu[keep])
+        return (result.bus_vm_pu[0] * np.exp(1j * angle)).astype(np.complex128)
+
+    def _dc_factor(self, outage: int):
+        g, branch = self.grid, self.grid.case.branch
+        in_service = g.branch_in_service.copy()
+        if outage >= 0:
+            in_service[outage] = False
+        tap = np.where(branch[:, TAP] == 0, 1.0, branch[:, TAP])
+        b = np.where(in_service, 1.0 / (branch[:, BR_X] * tap), 0.0)
+        n_br = g.n_branch
+        incidence = csr_matrix(
+            (
+                np.r_[np.ones(n_br), -np.ones(n_br)],
+                (np.r_[np.arange(n_br), np.arange(n_br)], np.r_[g.branch_from_bus, g.branch_to_bus]),
+            ),
+            shape=(n_br, g.n_bus),
+        )
+        keep = self._dc_keep
+        b_bus = (incidence[:, keep].T @ diags(b) @ incidence[:, keep]).tocsc()
+        isolated = np.asarray(b_bus.diagonal() == 0)  # buses no in-service branch reaches: left where they are
+        try:
+            return splu((b_bus + diags(isolated.astype(float))).tocsc())
+        except RuntimeError:  # an island without the reference bus: no DC angles, the plain start
+            return None
+
     # ------------------------------------------------------------------ solve
     def solve(
         self,
@@ -247,23 +339,38 @@ class PowerFlowEngine:
         self._sweeps.clear()
         self._sweep_masks.clear()
 
-    def _sweep(self, batch: int) -> ScenarioSweepCPP:
-        sweep = self._sweeps.get(batch)
+    def _sweep(self, key: tuple[int, bool]) -> ScenarioSweepCPP:
+        sweep = self._sweeps.get(key)
         if sweep is None:
             if len(self._sweeps) > 8:
                 self._sweeps.clear()
                 self._sweep_masks.clear()
-            self._sweep_masks.pop(batch, None)
+            self._sweep_masks.pop(key, None)
             sweep = ScenarioSweepCPP(self.model)
             sweep.nb_thread = self.n_threads
             sweep.compute_gen_results = True
-            self._sweeps[batch] = sweep
+            if key[1]:
+                algo = NR_KLU()
+                algo.set_config(sweep.get_algo_config())
+                algo.set_refactor_policy(RefactorPolicyType.Chord)
+                sweep.set_algo_config(algo.get_config())
+            self._sweeps[key] = sweep
         return sweep
 
     def _solve_chunk(self, inputs: PowerFlowInputs, v_start: np.ndarray, n_threads: int) -> PowerFlowResult:
+        result = self._solve_rows(inputs, v_start, n_threads, self.chord)
+        retry = np.flatnonzero(~result.converged) if self.chord else ()
+        if len(retry):  # chord iterations converge linearly and can stall where full Newton does not
+            again = self._solve_rows(inputs.rows(retry), v_start, n_threads, False)
+            for f in fields(result):
+                getattr(result, f.name)[retry] = getattr(again, f.name)
+        return result
+
+    def _solve_rows(self, inputs: PowerFlowInputs, v_start: np.ndarray, n_threads: int, chord: bool) -> PowerFlowResult:
         g = self.grid
         batch = inputs.batch_size
-        sweep = self._sweep(batch)
+        key = (batch, chord)
+        sweep = self._sweep(key)
         sweep.nb_thread = n_threads
         c = np.ascontiguousarray
         sweep.modify_load_p(c(inputs.load_p_mw, dtype=np.float64))
@@ -282,13 +389,13 @@ class PowerFlowEngine:
             trafo_mask[hit[trafo], self._branch_kind_pos[rows[trafo]]] = True
         # setting contingencies, even an all-False mask, makes the next compute about twice as slow
         # (measured: +0.1 ms on case39, +15 ms on ACTIVSg2000, one row): only set them when they change
-        last = self._sweep_masks.get(batch)
+        last = self._sweep_masks.get(key)
         if last is None or not (np.array_equal(last[0], line_mask) and np.array_equal(last[1], trafo_mask)):
             if len(self._line_rows):
                 sweep.set_contingency_lines(line_mask)
             if len(self._trafo_rows):
                 sweep.set_contingency_trafos(trafo_mask)
-            self._sweep_masks[batch] = (line_mask, trafo_mask)
+            self._sweep_masks[key] = (line_mask, trafo_mask)
         sweep.compute(v_start, self.max_iter, self.tol)
 
         converged = np.asarray(sweep.converged_mask(), dtype=bool)
