@@ -14,7 +14,9 @@ Peer in the same run: one raw lightsim2grid ``ac_pf`` of the grid.
 ``--report docs/results/<grid> --dataset data/datasets/<test split>`` times the trained ensemble instead:
 ``EnsembleDecider.from_report`` on the report's saved policies, deciding the split's test snapshots (their
 post-disturbance states passed in, solved first where
-the split does not store them), p50 / p99 of observation + policies + validation.
+the split does not store them), p50 / p99 of observation + policies + validation, per
+``--validation-threads`` and ``--validation`` mode (``all,ranked``: how many decisions and MW of losses
+ranking changes against validating all five).
 """
 
 import argparse
@@ -50,6 +52,9 @@ def main() -> None:
     parser.add_argument("--dataset", default=None, help="with --report: the dataset whose test snapshots to decide")
     parser.add_argument(
         "--validation-threads", default=None, help="with --report: comma-separated thread counts to compare"
+    )
+    parser.add_argument(
+        "--validation", default="all", help="with --report: comma-separated EnsembleDecider validation modes"
     )
     args = parser.parse_args()
     torch.set_num_threads(1)
@@ -128,25 +133,40 @@ def trained_ensemble(args) -> None:
         post = stored_result(test[i], "post")  # large grids' splits keep no states: solved here, not timed
         cases.append((snap, post if post is not None else problem.solve(snap.inputs())))
     threads = [None] if args.validation_threads is None else [int(t) for t in args.validation_threads.split(",")]
-    for n_threads in threads:
-        decider = EnsembleDecider.from_report(problem, args.report, fallback="oracle", validation_threads=n_threads)
-        parts = {"observation": [], "policies": [], "validation": []}
-        sources = {}
-        for i in range(n + 5):
-            snap, post = cases[i % n]
-            d = decider.decide(snap, post=post)
-            if i >= 5:
+    reference = {}  # validation="all"'s decisions, for what the other modes change
+    for mode in args.validation.split(","):
+        for n_threads in threads:
+            decider = EnsembleDecider.from_report(
+                problem, args.report, fallback="oracle", validation_threads=n_threads, validation=mode
+            )
+            parts = {"observation": [], "policies": [], "validation": []}
+            sources, validated, picks = {}, [], []
+            for i in range(n + 5):
+                snap, post = cases[i % n]
+                d = decider.decide(snap, post=post)
+                if i < 5:
+                    continue
                 for key, values in parts.items():
                     values.append(d.timings_ms[key])
                 kind = d.source.split()[0]
                 sources[kind] = sources.get(kind, 0) + 1
-        p50, p99 = percentiles(np.sum(list(parts.values()), axis=0))
-        detail = ", ".join(f"{k} p50 {np.percentile(v, 50):.2f}" for k, v in parts.items())
-        print(
-            f"{report['grid']}: trained ensemble of {len(decider.policies)} ({args.report}), {n} test snapshots, "
-            f"{decider.validation_threads} validation threads: observation + policies + validation p50 {p50:.2f} / "
-            f"p99 {p99:.2f} ms ({detail}); decisions by source {sources}"
-        )
+                validated.append(sum(bool(c.get("validated")) for c in d.candidates))
+                picks.append((d.source, d.loss_mw))
+            p50, p99 = percentiles(np.sum(list(parts.values()), axis=0))
+            detail = ", ".join(f"{k} p50 {np.percentile(v, 50):.2f}" for k, v in parts.items())
+            line = (
+                f"{report['grid']}: trained ensemble of {len(decider.policies)} ({args.report}), {n} test snapshots, "
+                f"validation {mode!r} on {decider.validation_threads} threads: observation + policies + validation "
+                f"p50 {p50:.2f} / p99 {p99:.2f} ms ({detail}); power flows per decision {np.mean(validated):.2f}; "
+                f"decisions by source {sources}"
+            )
+            if mode == "all":
+                reference.setdefault("picks", picks)
+            elif "picks" in reference:
+                same = sum(a[0] == b[0] for a, b in zip(picks, reference["picks"]))
+                extra = np.mean([b[1] - a[1] for a, b in zip(reference["picks"], picks)])
+                line += f"; same decision as 'all' in {same}/{len(picks)}, {extra:+.3f} MW of losses on average"
+            print(line, flush=True)
 
 
 if __name__ == "__main__":

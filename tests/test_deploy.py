@@ -177,6 +177,43 @@ def test_stacked_ensemble_forward_matches_each_policy(problem, tmp_path, test_sp
         assert a.source == b.source and np.allclose(a.gen_setpoint_mw, b.gen_setpoint_mw, atol=1e-3)
 
 
+def test_ranked_validation_executes_only_validated_actions_and_finds_what_all_finds(problem, tmp_path, test_split):
+    """validation="ranked" validates the proposal with the best estimated loss first and the others only when
+    it fails: it executes only AC-feasible agent actions, uses the fallback exactly where validating all five
+    does, and validates one power flow where the first is feasible."""
+    paths = [_save(tmp_path, problem, s) for s in (3, 4, 5)]
+    every, ranked = (EnsembleDecider.from_runs(problem, paths, validation=v) for v in ("all", "ranked"))
+    for i in range(test_split.batch_size[0]):
+        a, b = every.decide(test_split[i]), ranked.decide(test_split[i])
+        assert a.source.startswith("agent") == b.source.startswith("agent")
+        assert a.feasible == b.feasible
+        validated = [c for c in b.candidates if c["validated"]]
+        assert all(c["loss_estimate_mw"] is not None for c in b.candidates)
+        if b.source.startswith("agent"):
+            chosen = b.candidates[int(b.source.split()[1])]
+            assert chosen["validated"] and chosen["feasible"] and chosen["loss_mw"] == b.loss_mw
+            assert b.loss_mw >= a.loss_mw - 1e-9  # all five validated never picks worse
+        else:
+            assert len(validated) == 3  # every proposal was validated before falling back
+    # agents that all propose the benchmark (a zero action in benchmark_residual mode): ranked validates one
+    # power flow where the benchmark is feasible, all three where it is not
+    grid = problem.grid
+    zero = deterministic_policy(_actor(grid, 9), grid.n_plant)
+    last = [m for m in zero.modules() if isinstance(m, torch.nn.Linear)][-1]
+    torch.nn.init.zeros_(last.weight), torch.nn.init.zeros_(last.bias)
+    zero.meta = {"action_mode": "benchmark_residual"}
+    benchmarks = EnsembleDecider(problem, [zero, zero, zero], validation="ranked")
+    counts = set()
+    for i in range(test_split.batch_size[0]):
+        d = benchmarks.decide(test_split[i])
+        validated = sum(c["validated"] for c in d.candidates)
+        assert validated == (1 if d.source.startswith("agent") else 3)
+        counts.add(validated)
+    assert 1 in counts
+    with pytest.raises(ValueError, match="validation must be one of"):
+        EnsembleDecider.from_runs(problem, paths, validation="some")
+
+
 def test_bad_snapshots_are_refused(problem, tmp_path, test_split):
     decider = EnsembleDecider.from_runs(problem, [_save(tmp_path, problem, 6)], fallback="benchmark")
     row = {k: test_split[0][k].numpy().copy() for k in ("gen_setpoint_mw", "load_p_mw", "load_q_mvar", "hvdc_p_mw")}

@@ -534,6 +534,24 @@ def test_dc_warm_start_reaches_the_same_state_in_fewer_iterations(ieee39, outage
     assert dc.n_iter.mean() < plain.n_iter.mean()
 
 
+def test_dc_loss_change_ranks_redispatches_as_the_ac_losses_do(ieee39):
+    """dc_loss_change_mw (solved flows moved by their DC response, r P^2 per branch) follows the AC loss
+    change of re-dispatch alternatives closely enough to rank them: correlation above 0.95 over 32 rows
+    whose AC loss changes span a few MW (3.7)."""
+    engine = PowerFlowEngine(ieee39)
+    before = engine.case_inputs(1)
+    solved = engine.solve(before)
+    rng = np.random.default_rng(2)
+    after = engine.case_inputs(32)
+    pg = before.gen_p_mw[0]
+    shift = rng.uniform(-0.1, 0.1, size=(32, ieee39.n_gen)) * pg
+    after.gen_p_mw[:] = pg + shift - shift.sum(axis=1, keepdims=True) * pg / pg.sum()
+    ac = engine.solve(after).loss_mw - solved.loss_mw[0]
+    estimate = engine.dc_loss_change_mw(solved, after)
+    assert estimate.shape == (32,) and np.ptp(ac) > 2.0
+    assert np.corrcoef(ac, estimate)[0, 1] > 0.95
+
+
 def test_outage_does_not_leak_into_later_calls(ieee39):
     engine = PowerFlowEngine(ieee39)
     clean = engine.solve(engine.case_inputs(2))

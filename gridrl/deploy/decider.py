@@ -215,7 +215,9 @@ class Decision:
         validation and none was refused.
     candidates: per agent, ``refused`` (its action was not finite: never validated nor executed, with
         its ``reason``; then converged/feasible are False and freq_dev_hz, overflow_count, loss_mw None),
-        else its validated converged, freq_dev_hz, overflow_count, loss_mw, feasible.
+        else ``validated`` and, if so, its converged, freq_dev_hz, overflow_count, loss_mw, feasible (None
+        when not: ``validation="ranked"`` validated a better-ranked feasible one), and ``loss_estimate_mw``
+        (the ranking's estimate; None with ``validation="all"``).
     timings_ms: observation, policies, validation, fallback, total.
     """
 
@@ -231,6 +233,8 @@ class Decision:
     candidates: list[dict] = field(default_factory=list)
     timings_ms: dict[str, float] = field(default_factory=dict)
 
+
+VALIDATION_MODES = ("all", "ranked")
 
 #: a power flow below this many ms is validated on one thread (``EnsembleDecider(validation_threads=None)``)
 THREADED_PF_MS = 1.0
@@ -250,6 +254,11 @@ class EnsembleDecider:
         validation_threads: threads of the one power flow that validates the proposals (default: one
             where a power flow of the grid takes under ``THREADED_PF_MS`` (starting and joining threads
             then costs more than they save: ieee118), else the machine's cores, at most one per proposal).
+        validation: ``"all"`` (every proposal's AC power flow; the feasible one with the best objective is
+            executed) or ``"ranked"`` (proposals ranked by an estimate of the objective, ``_estimate``: the
+            first is validated alone and executed if feasible, else the others are validated as with
+            ``"all"``; one power flow instead of five where agents are mostly right, on a grid whose power
+            flow costs milliseconds). Either way only an AC-validated feasible action is executed.
     """
 
     def __init__(
@@ -260,6 +269,7 @@ class EnsembleDecider:
         objective: str = "loss_mw",
         oracle: RedispatchOracle | None = None,
         validation_threads: int | None = None,
+        validation: str = "all",
     ):
         if fallback not in ("oracle", "benchmark"):
             raise ValueError(f"fallback must be 'oracle' or 'benchmark', got {fallback!r}")
@@ -267,6 +277,9 @@ class EnsembleDecider:
             raise ValueError(f"objective must be 'loss_mw' or 'production_cost_per_h', got {objective!r}")
         if not policies:
             raise ValueError("an ensemble needs at least one policy")
+        if validation not in VALIDATION_MODES:
+            raise ValueError(f"validation must be one of {list(VALIDATION_MODES)}, got {validation!r}")
+        self.validation = validation
         self.problem, self.grid = problem, problem.grid
         self.policies = list(policies)
         self.fallback, self.objective = fallback, objective
@@ -373,6 +386,29 @@ class EnsembleDecider:
             actions.append(policy.act_on_features(features[first]))
         return actions
 
+    def _estimate(self, post: PowerFlowResult, inputs: PowerFlowInputs, setpoints: np.ndarray) -> np.ndarray:
+        """(m,) the ranking of ``validation="ranked"``: each proposal's DC estimate of its loss change from the
+        snapshot's state (``PowerFlowEngine.dc_loss_change_mw``), or its production cost at its setpoints."""
+        if self.objective == "production_cost_per_h":
+            return production_cost_per_h(self.grid, setpoints)
+        estimate = self.problem.engine.dc_loss_change_mw(post, inputs)
+        return np.zeros(len(setpoints)) if estimate is None else estimate
+
+    def _validate(
+        self, post: PowerFlowResult, inputs: PowerFlowInputs, setpoints: np.ndarray, rows: np.ndarray
+    ) -> tuple[PowerFlowResult, np.ndarray, np.ndarray, np.ndarray]:
+        """AC power flows of the proposals ``rows`` (warm-started from the snapshot's state moved by the DC
+        response to their mean change of injections, on parallel threads): (result, feasible, overflow
+        count, objective), in the order of ``rows``."""
+        part = inputs.rows(rows)
+        res = self.problem.solve(
+            part,
+            v_start=self.problem.engine.dc_warm_start(post, part),
+            n_threads=min(len(rows), self.validation_threads),
+        )
+        ok, count = self._feasible(res, setpoints[rows])
+        return res, ok, count, self._objective(res)
+
     def _feasible(self, res: PowerFlowResult, gen_setpoint_mw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         count = self.problem.overflow_count(res)
         ok = self.problem.solved(res, gen_setpoint_mw, count)
@@ -418,6 +454,7 @@ class EnsembleDecider:
                 "agent": i,
                 "refused": True,
                 "reason": refused.get(i, ""),
+                "validated": False,
                 "feasible": False,
                 "converged": False,
                 "freq_dev_hz": None,
@@ -437,38 +474,51 @@ class EnsembleDecider:
                 imbalance_mw=np.repeat(post.primary_response_mw, m),
                 mode=self._action_modes[valid],
             )
-            # warm-started from the snapshot's own state moved by the DC response to the proposals' mean
-            # change of injections, the proposals on parallel threads
             inputs = snap.inputs(setpoints, shed)
-            res = self.problem.solve(
-                inputs,
-                v_start=self.problem.engine.dc_warm_start(post, inputs),
-                n_threads=min(m, self.validation_threads),
-            )
-            ok, count = self._feasible(res, setpoints)
-            score = self._objective(res)
-            for j, i in enumerate(valid.tolist()):
+            rows, estimate = np.arange(m), None
+            if self.validation == "ranked" and m > 1:
+                estimate = self._estimate(post, inputs, setpoints)
+                rows = np.argsort(estimate, kind="stable")
+            res, ok, count, score = self._validate(post, inputs, setpoints, rows[:1] if estimate is not None else rows)
+            if estimate is not None and not ok.any():  # the predicted best failed: validate the others too
+                more = self._validate(post, inputs, setpoints, rows[1:])
+                res = PowerFlowResult.concatenate([res, more[0]])
+                ok, count, score = (np.concatenate([a, b]) for a, b in zip((ok, count, score), more[1:]))
+            rows = rows[: len(ok)]  # the validated rows, in the order of res
+            for row in range(m):  # the validated ones are filled in below
+                i = int(valid[row])
                 candidates[i] = {
                     "agent": i,
                     "refused": False,
-                    "feasible": bool(ok[j]),
-                    "converged": bool(res.converged[j]),
-                    "freq_dev_hz": float(res.freq_dev_hz[j]),
-                    "overflow_count": int(count[j]),
-                    "loss_mw": float(res.loss_mw[j]),
+                    "validated": False,
+                    "feasible": None,
+                    "converged": None,
+                    "freq_dev_hz": None,
+                    "overflow_count": None,
+                    "loss_mw": None,
+                    "loss_estimate_mw": float(estimate[row]) if estimate is not None else None,
                 }
+            for j, row in enumerate(rows.tolist()):
+                candidates[int(valid[row])].update(
+                    validated=True,
+                    feasible=bool(ok[j]),
+                    converged=bool(res.converged[j]),
+                    freq_dev_hz=float(res.freq_dev_hz[j]),
+                    overflow_count=int(count[j]),
+                    loss_mw=float(res.loss_mw[j]),
+                )
         t3 = time.perf_counter()
         timings = {"observation": 1e3 * (t1 - t0), "policies": 1e3 * (t2 - t1), "validation": 1e3 * (t3 - t2)}
         refusals = "; ".join(refused.values())
         if ok.any():
             j = int(np.flatnonzero(ok)[np.argmin(score[ok])])
-            best = int(valid[j])
+            row = int(rows[j])
             timings["total"] = 1e3 * (time.perf_counter() - t0)
             return Decision(
-                f"agent {best}",
-                actions[j].astype(np.float32),
-                setpoints[j],
-                shed[j],
+                f"agent {int(valid[row])}",
+                actions[row].astype(np.float32),
+                setpoints[row],
+                shed[row],
                 True,
                 float(res.freq_dev_hz[j]),
                 int(count[j]),

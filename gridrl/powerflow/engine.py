@@ -27,7 +27,7 @@ from scipy.sparse import csr_matrix, diags
 from scipy.sparse.linalg import splu
 
 from gridrl.grid import Grid
-from gridrl.grid.matpower import BR_X, BS, BUS_TYPE, GS, REF_BUS_TYPE, SHIFT, TAP, VA, VM
+from gridrl.grid.matpower import BR_R, BR_X, BS, BUS_TYPE, GS, REF_BUS_TYPE, SHIFT, TAP, VA, VM
 
 with warnings.catch_warnings():
     warnings.simplefilter("ignore")
@@ -193,9 +193,24 @@ class PowerFlowEngine:
         ends = np.concatenate([grid.branch_from_bus, grid.branch_to_bus])
         self._bus_incidence = csr_matrix((np.ones(2 * n_br), (ends, np.arange(2 * n_br))), shape=(grid.n_bus, 2 * n_br))
         self._case_of_sweep_branch = np.argsort(self._sweep_order)  # case row -> position in the sweep's order
-        self._dc_lu: dict[int, object] = {}  # outage -> LU of the reduced DC susceptance matrix (dc_warm_start)
-        self._gen_bus = grid.gen_bus
-        self._hvdc_bus = hvdc_bus.astype(np.int64)
+        # DC response (dc_warm_start, dc_loss_change_mw): per outage the LU of the reduced susceptance matrix
+        # and the branch susceptances; injections onto buses as matrices
+        self._dc_lu: dict[int, object] = {}
+        self._dc_b: dict[int, np.ndarray] = {}
+        n_br = grid.n_branch
+        rows = np.r_[np.arange(n_br), np.arange(n_br)]
+        ends = np.r_[grid.branch_from_bus, grid.branch_to_bus]
+        self._dc_incidence = csr_matrix((np.r_[np.ones(n_br), -np.ones(n_br)], (rows, ends)), shape=(n_br, grid.n_bus))
+        self._branch_r_pu = case.branch[:, BR_R]
+
+        def onto(bus: np.ndarray) -> csr_matrix:  # (n_bus, n_elements) 0/1: element values summed per bus
+            return csr_matrix((np.ones(len(bus)), (bus, np.arange(len(bus)))), shape=(grid.n_bus, len(bus)))
+
+        self._gen_onto_bus, self._load_onto_bus, self._hvdc_onto_bus = (
+            onto(grid.gen_bus),
+            onto(grid.load_bus),
+            onto(hvdc_bus.astype(np.int64)),
+        )
         self._shunt_g_mw = case.bus[:, GS]
         self._shunt_b_mvar = case.bus[:, BS]
         self._gen_on = grid.gen_in_service
@@ -255,34 +270,55 @@ class PowerFlowEngine:
     def dc_warm_start(self, result: PowerFlowResult, inputs: PowerFlowInputs) -> np.ndarray:
         """(n_bus,) complex voltages to start ``inputs``' rows from: ``result``'s first row (a solved state of
         the rows' topology, the first row's outage: e.g. a snapshot before its re-dispatch) with its angles
-        moved by the DC power-flow response to the rows' mean change of net bus injection (their setpoints,
-        demand and HVDC against the solved injections, what that leaves unbalanced shared as the distributed
-        slack shares it). Only a starting point: the
-        rows are solved to the same tolerance from it, in fewer iterations when the change is large
-        (ACTIVSg2000 re-dispatch proposals: 14 -> 9 chord iterations). One sparse solve; the reduced
-        susceptance matrix is factorised once per outage."""
+        moved by the DC power-flow response to the rows' mean change of net bus injection (``_dc_angles``).
+        Only a starting point: the rows are solved to the same tolerance from it, in fewer iterations when
+        the change is large (ACTIVSg2000 re-dispatch proposals: 14 -> 9 chord iterations)."""
+        angle = np.deg2rad(result.bus_va_deg[0])
+        moved = self._dc_angles(result, inputs, mean=True)
+        if moved is not None:
+            angle = angle + moved[0]
+        return (result.bus_vm_pu[0] * np.exp(1j * angle)).astype(np.complex128)
+
+    def dc_loss_change_mw(self, result: PowerFlowResult, inputs: PowerFlowInputs) -> np.ndarray | None:
+        """(B,) estimated change of branch losses (MW) from ``result``'s first row to each row of ``inputs``:
+        the solved active flows moved by their DC response (``_dc_angles``), losses r P^2 per branch. A
+        ranking of nearby alternatives, not a loss figure (reactive flows and voltages are held); None
+        where the topology has no DC solution (an island without the reference bus)."""
+        angles = self._dc_angles(result, inputs, mean=False)
+        if angles is None:
+            return None
+        b = self._dc_b[int(inputs.branch_outage[0])]
+        base = self.grid.base_mva
+        flow = (result.branch_p_from_mw[0] - result.branch_p_to_mw[0]) / (2 * base)  # p.u., from -> to
+        moved = flow + (self._dc_incidence @ angles.T).T * b
+        return ((moved**2 - flow**2) @ self._branch_r_pu) * base
+
+    def _dc_angles(self, result: PowerFlowResult, inputs: PowerFlowInputs, mean: bool) -> np.ndarray | None:
+        """(B, n_bus) DC angle changes (rad) from ``result``'s first row to each row of ``inputs`` ((1, n_bus)
+        for their mean with ``mean``): each row's net bus injections (setpoints, demand, HVDC) less the
+        solved ones, what that leaves unbalanced shared as the distributed slack shares it, through the
+        reduced susceptance matrix of the first row's outage (factorised once per outage)."""
         g = self.grid
         outage = int(inputs.branch_outage[0])
         if outage not in self._dc_lu:
             if len(self._dc_lu) > 8:
                 self._dc_lu.clear()
+                self._dc_b.clear()
             self._dc_lu[outage] = self._dc_factor(outage)
         lu = self._dc_lu[outage]
-        angle = np.deg2rad(result.bus_va_deg[0])
         if lu is None:
-            return (result.bus_vm_pu[0] * np.exp(1j * angle)).astype(np.complex128)
-        n = g.n_bus
-        new = (
-            np.bincount(self._gen_bus, np.where(self._gen_on, inputs.gen_p_mw, 0.0).mean(axis=0), n)
-            - np.bincount(g.load_bus, inputs.load_p_mw.mean(axis=0), n)
-            + np.bincount(self._hvdc_bus, inputs.hvdc_p_mw.mean(axis=0), n)
-        )
-        change = new - result.bus_p_inj_mw[0]
-        change -= change.sum() * self._slack_share_of_bus  # what the rows leave unbalanced, the slack takes
-        change_pu = change / g.base_mva
+            return None
+        gen = np.where(self._gen_on, inputs.gen_p_mw, 0.0)
+        load, hvdc = inputs.load_p_mw, inputs.hvdc_p_mw
+        if mean:
+            gen, load, hvdc = gen.mean(axis=0)[None], load.mean(axis=0)[None], hvdc.mean(axis=0)[None]
+        new = self._gen_onto_bus @ gen.T - self._load_onto_bus @ load.T + self._hvdc_onto_bus @ hvdc.T
+        change = new.T - result.bus_p_inj_mw[0]
+        change -= change.sum(axis=1, keepdims=True) * self._slack_share_of_bus
         keep = self._dc_keep
-        angle[keep] += lu.solve(change_pu[keep])
-        return (result.bus_vm_pu[0] * np.exp(1j * angle)).astype(np.complex128)
+        angles = np.zeros_like(change)
+        angles[:, keep] = lu.solve(np.ascontiguousarray(change[:, keep].T / g.base_mva)).T
+        return angles
 
     def _dc_factor(self, outage: int):
         g, branch = self.grid, self.grid.case.branch
@@ -291,15 +327,8 @@ class PowerFlowEngine:
             in_service[outage] = False
         tap = np.where(branch[:, TAP] == 0, 1.0, branch[:, TAP])
         b = np.where(in_service, 1.0 / (branch[:, BR_X] * tap), 0.0)
-        n_br = g.n_branch
-        incidence = csr_matrix(
-            (
-                np.r_[np.ones(n_br), -np.ones(n_br)],
-                (np.r_[np.arange(n_br), np.arange(n_br)], np.r_[g.branch_from_bus, g.branch_to_bus]),
-            ),
-            shape=(n_br, g.n_bus),
-        )
-        keep = self._dc_keep
+        self._dc_b[outage] = b
+        incidence, keep = self._dc_incidence, self._dc_keep
         b_bus = (incidence[:, keep].T @ diags(b) @ incidence[:, keep]).tocsc()
         isolated = np.asarray(b_bus.diagonal() == 0)  # buses no in-service branch reaches: left where they are
         try:
