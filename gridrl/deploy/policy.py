@@ -88,7 +88,7 @@ def _mlp_layers(policy) -> tuple[NormalizedMLP, list[nn.Module]] | None:
 class StackedPolicies(nn.Module):
     """K policies of one architecture as one module: (B, d) -> (K, B, n_actions), one batched matrix product
     per layer instead of K small ones (at batch 1 a forward pass is mostly per-operation overhead: five
-    ieee118 agents 0.8 -> 0.2 ms). ``d`` is the observation, or the shared projection's features where the
+    ieee118 agents 0.48 -> 0.31 ms). ``d`` is the observation, or the shared projection's features where the
     policies have one (``DeterministicPolicy.act_on_features``). The same numbers as each policy's own
     forward, up to float32 summation order. Build with ``StackedPolicies.of(policies)``."""
 

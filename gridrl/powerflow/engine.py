@@ -35,8 +35,8 @@ with warnings.catch_warnings():
     from lightsim2grid.network import init_from_matpower
 
 
-#: ``newton="auto"`` takes the chord method from this many buses on. Measured one row warm-started
-#: (``benchmarks/powerflow.py``): ACTIVSg2000 5.2 -> 3.0 ms (6.8 chord iterations for 3 full ones),
+#: ``newton="auto"`` takes the chord method from this many buses on. Measured (``ControlProblem.solve``, one
+#: row warm-started from the snapshot's state): ACTIVSg2000 5.2 -> 3.0 ms (6.8 chord iterations for 3 full ones),
 #: case118 0.16 -> 0.15 ms, case39 0.19 -> 0.24 ms cold-started (8-13 cheap iterations cost more than
 #: 4 factorisations of a small Jacobian).
 CHORD_MIN_BUSES = 1000
