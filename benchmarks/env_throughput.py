@@ -44,7 +44,7 @@ def raw_sweep_rate(problem, env: FrequencyControlEnv, seconds: float) -> float:
     """Power flows/s of the bare threaded sweep on the env's current injections (batch of the env)."""
     engine = problem.engine
     engine.solve(env._inputs(np.arange(env.n_envs)))
-    sweep = engine._sweeps[env.n_envs]
+    sweep = engine._sweeps[(env.n_envs, engine.chord)]  # the sweep that solve() just used
     count, start = 0, time.perf_counter()
     while time.perf_counter() - start < seconds:
         sweep.compute(engine.v_init, engine.max_iter, engine.tol)
