@@ -12,8 +12,9 @@ env:
 collector:
   total_frames: 80000
   init_random_frames: 0   # no uniform random warm-up: the benchmark-centred initial policy explores enough, and the
-                          # 1,024 random re-dispatches were 1,289-1,335 of a run's ~1,900 training overflows (seed 8
-                          # at 8,192 steps: SSAC 767 overflows and 136.2 MW of test losses, against 1,800 and 138.4)
+                          # 1,024 random re-dispatches were 1,289-1,335 of a run's ~1,900 training overflows (SSAC
+                          # seed 8 at 8,192 steps, lambda from 5: 767 overflows and 136.2 MW of mean test losses,
+                          # against 1,882 and about 138.4 MW with the warm-up)
 time_budget_s: 1200
 dataset:
   n_test: 2000
