@@ -197,9 +197,7 @@ class PowerFlowEngine:
         # and the branch susceptances; injections onto buses as matrices
         self._dc_lu: dict[int, object] = {}
         self._dc_b: dict[int, np.ndarray] = {}
-        n_br = grid.n_branch
-        rows = np.r_[np.arange(n_br), np.arange(n_br)]
-        ends = np.r_[grid.branch_from_bus, grid.branch_to_bus]
+        rows = np.r_[np.arange(n_br), np.arange(n_br)]  # (n_branch, n_bus) signed: +1 at the from end, -1 at the to end
         self._dc_incidence = csr_matrix((np.r_[np.ones(n_br), -np.ones(n_br)], (rows, ends)), shape=(n_br, grid.n_bus))
         self._branch_r_pu = case.branch[:, BR_R]
 
