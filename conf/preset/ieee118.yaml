@@ -1,7 +1,7 @@
 # @package _global_
 # Training preset of ieee118 (picked by grid=ieee118): 54 plants, about 650-dim observation.
-# Wider networks, a larger env batch (the power flows are 3x dearer than ieee39's), no random warm-up and a
-# time budget of 20 minutes per seed on one core.
+# Wider networks, a larger env batch (the power flows are 3x dearer than ieee39's) and a time budget
+# of 20 minutes per seed on one core.
 # Eq. 22's offset E1 = 4: with the default 1, the nominal 145 MW of losses / E2 = 100 make every safe
 # reward negative, below a small overflow's, and plain SAC learns to overflow (safe_reward_floor).
 network_hidden: [256, 256]
@@ -11,10 +11,6 @@ env:
     e1: 4.0
 collector:
   total_frames: 80000
-  init_random_frames: 0   # no uniform random warm-up: the benchmark-centred initial policy explores enough, and the
-                          # 1,024 random re-dispatches were 1,289-1,335 of a run's ~1,900 training overflows (SSAC
-                          # seed 8 at 8,192 steps, lambda from 5: 767 overflows and 136.2 MW of mean test losses,
-                          # against 1,882 and about 138.4 MW with the warm-up)
 time_budget_s: 1200
 dataset:
   n_test: 2000
