@@ -29,7 +29,7 @@ from gridrl.grid import Grid
 from gridrl.powerflow import PowerFlowInputs, PowerFlowResult
 from gridrl.scenarios.dataset import grid_fingerprint
 from gridrl.scenarios.oracle import RedispatchOracle
-from gridrl.scenarios.problem import LIMIT_TOLERANCE_MW, ControlProblem
+from gridrl.scenarios.problem import LIMIT_TOLERANCE_MW, ControlProblem, complex_voltage
 
 ARRAY_FIELDS = ("gen_setpoint_mw", "load_p_mw", "load_q_mvar", "hvdc_p_mw")
 
@@ -397,13 +397,16 @@ class EnsembleDecider:
     def _validate(
         self, post: PowerFlowResult, inputs: PowerFlowInputs, setpoints: np.ndarray, rows: np.ndarray
     ) -> tuple[PowerFlowResult, np.ndarray, np.ndarray, np.ndarray]:
-        """AC power flows of the proposals ``rows`` (warm-started from the snapshot's state moved by the DC
-        response to their mean change of injections, on parallel threads): (result, feasible, overflow
-        count, objective), in the order of ``rows``."""
+        """AC power flows of the proposals ``rows`` on parallel threads: (result, feasible, overflow count,
+        objective), in the order of ``rows``. Warm-started from the snapshot's state, moved by the DC response
+        to the proposals' mean change of injections where the engine takes the chord method (a large grid:
+        ACTIVSg2000 14 -> 9 iterations); on a small grid the DC solve costs more than it saves (ieee118:
+        0.1 ms for 0.6 of a 0.04 ms iteration per row)."""
         part = inputs.rows(rows)
+        engine = self.problem.engine
         res = self.problem.solve(
             part,
-            v_start=self.problem.engine.dc_warm_start(post, part),
+            v_start=engine.dc_warm_start(post, part) if engine.chord else complex_voltage(post),
             n_threads=min(len(rows), self.validation_threads),
         )
         ok, count = self._feasible(res, setpoints[rows])
