@@ -508,6 +508,23 @@ def test_chord_newton_reaches_the_full_newton_state(ieee39, primary):
         PowerFlowEngine(ieee39, newton="quasi")
 
 
+@pytest.mark.slow
+def test_chord_is_the_default_on_activsg2000_and_agrees_with_full_newton():
+    from gridrl.scenarios.problem import ControlProblem
+    from gridrl.scenarios.sampler import SnapshotSampler
+
+    problem = ControlProblem(load_grid("activsg2000"))
+    assert problem.engine.chord
+    inputs = SnapshotSampler(problem).sample(4, np.random.default_rng(1)).post_inputs()
+    full = PowerFlowEngine(problem.grid, newton="full").solve(inputs)
+    chord = problem.engine.solve(inputs)
+    assert full.converged.all()
+    np.testing.assert_array_equal(chord.converged, full.converged)
+    np.testing.assert_allclose(chord.bus_vm_pu, full.bus_vm_pu, atol=1e-7)
+    np.testing.assert_allclose(chord.bus_va_deg, full.bus_va_deg, atol=1e-5)
+    np.testing.assert_allclose(chord.loss_mw, full.loss_mw, atol=1e-4)
+
+
 @pytest.mark.parametrize("outage", [False, True])
 def test_dc_warm_start_reaches_the_same_state_in_fewer_iterations(ieee39, outage):
     """Re-dispatch rows started from a solved state moved by the DC response to their mean injection change
