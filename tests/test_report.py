@@ -75,3 +75,17 @@ def test_report_for_two_seeds_and_plain_sac(tmp_path):
         assert check["outcome_changes"] >= round(changed)
     ensemble16 = EnsembleDecider.from_report(ControlProblem(load_grid("ieee39")), out16)
     assert ensemble16.policies[0].meta["weights_dtype"] == "float16"
+    # the ensemble with ranked validation: as safe, and said so in its row; a bad mode is refused before any work
+    ranked = make_report(
+        [runs], tmp_path / "ranked", command="pytest", save_policies=False, ensemble_validation="ranked"
+    )
+    row = ranked["baselines"][-1]
+    assert "ranked validation" in row["label"] and row["overflow_where_reference_feasible"] == 0
+    assert row["success_rate"] == ensemble["success_rate"]
+    import pytest
+
+    from gridrl.errors import InputError
+
+    with pytest.raises(InputError, match="ensemble_validation.*'some'"):
+        make_report([runs], tmp_path / "never", command="pytest", ensemble_validation="some")
+    assert not (tmp_path / "never").exists()

@@ -25,6 +25,7 @@ from gridrl.deploy import (
     share_onnx_initializers,
     share_projection,
 )
+from gridrl.deploy.decider import VALIDATION_MODES
 from gridrl.envs import observation_vector
 from gridrl.errors import InputError
 from gridrl.powerflow import PowerFlowResult
@@ -264,6 +265,7 @@ def make_report(
     save_policies: bool = True,
     dataset_path: str | Path | None = None,
     policy_dtype: str = "float32",
+    ensemble_validation: str = "all",
 ) -> dict:
     """Evaluate every run under ``run_paths`` on its test split and write the report into ``out_dir``.
 
@@ -274,9 +276,12 @@ def make_report(
     from them) and ``.onnx`` (when the ``deploy`` extra is installed). ``policy_dtype="float16"`` saves
     float16 weights (``half_weights``; for activsg2000's 9,634 x 512 projection) and evaluates those
     policies throughout; each agent row then says how its decisions differ from the float32 policy's.
+    ``ensemble_validation``: the validated ensemble's ``EnsembleDecider(validation=)`` (``"all"`` or ``"ranked"``).
     """
     if policy_dtype not in ("float32", "float16"):
         raise InputError(f"policy_dtype: expected 'float32' or 'float16', got {policy_dtype!r}")
+    if ensemble_validation not in VALIDATION_MODES:
+        raise InputError(f"ensemble_validation: expected one of {list(VALIDATION_MODES)}, got {ensemble_validation!r}")
     half = policy_dtype == "float16"
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -398,7 +403,7 @@ def make_report(
 
     ensemble_row = None
     if ensemble and policies:
-        ensemble_row = _ensemble(problem, policies, test, ref)
+        ensemble_row = _ensemble(problem, policies, test, ref, ensemble_validation)
         counts["Validated ensemble"] = ensemble_row.pop("overflow_counts")
         baselines.append(ensemble_row)
 
@@ -483,8 +488,8 @@ def _save_policies(folder: Path, agents_files: list, observations: torch.Tensor,
             raise RuntimeError(f"{onnx_path}: ONNX Runtime differs from the policy by {gap:.2e} (> 1e-5)")
 
 
-def _ensemble(problem, policies, test, ref: _References) -> dict:
-    decider = EnsembleDecider(problem, policies, fallback="oracle")
+def _ensemble(problem, policies, test, ref: _References, validation: str) -> dict:
+    decider = EnsembleDecider(problem, policies, fallback="oracle", validation=validation)
     n = test.batch_size[0]
     solved, counts, freq_ok, loss, totals, sources = [], [], [], [], [], {}
     for i in range(n):
@@ -500,7 +505,8 @@ def _ensemble(problem, policies, test, ref: _References) -> dict:
     feasible_ref = ref.optimum_ok if ref.has_optimum else ref.oracle_ok
     unsafe = int(((counts > 0) & feasible_ref).sum())
     return {
-        "label": f"validated ensemble of {len(policies)} (oracle fallback)",
+        "label": f"validated ensemble of {len(policies)} (oracle fallback"
+        + (", ranked validation)" if validation == "ranked" else ")"),
         "total_cases": n,
         "unsolved_frequency": int((~freq_ok).sum()),
         "unsolved_flows": int((counts > 0).sum()),
