@@ -6,6 +6,8 @@ activation: relu
 normalize_observation: 4096  # standardise observations with statistics of this many reset states (0: off)
 observation_projection: 0    # > 0: principal components of the standardised reset states the networks learn on
                              #   (a frozen first layer of the deployed actor; conf/preset/activsg2000.yaml)
+critic_features: none        # dc: both critics also get the action's DC-predicted monitored loadings and loss
+                             #   change (gridrl.envs.features; beyond the paper; the actor is unchanged)
 policy_average_decay: 0.998  # evaluate and save a Polyak average of the actor (0: the live actor)
 value_network: false      # true: SAC v1 with a state-value network (paper eqs. 8-11)
 gamma: 0.99

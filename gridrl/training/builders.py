@@ -39,11 +39,14 @@ class NormalizedMLP(nn.Module):
 
     The statistics are buffers, so they travel with the state dict into checkpoints, exported
     policies and ``gridrl.deploy``. Later inputs (the action of a Q network) pass unchanged.
+    ``features``: a module of the raw observation and the later inputs whose output is appended
+    (a critic's ``ActionConsequences``).
     """
 
-    def __init__(self, mlp: nn.Module, obs_size: int):
+    def __init__(self, mlp: nn.Module, obs_size: int, features: nn.Module | None = None):
         super().__init__()
         self.mlp = mlp
+        self.features = features
         self.register_buffer("obs_mean", torch.zeros(obs_size))
         self.register_buffer("obs_std", torch.ones(obs_size))
 
@@ -52,7 +55,8 @@ class NormalizedMLP(nn.Module):
         self.obs_std.copy_(std)
 
     def forward(self, observation: torch.Tensor, *others: torch.Tensor) -> torch.Tensor:
-        return self.mlp((observation - self.obs_mean) / self.obs_std, *others)
+        extra = () if self.features is None else (self.features(observation, *others),)
+        return self.mlp((observation - self.obs_mean) / self.obs_std, *others, *extra)
 
 
 def observation_statistics(observations: torch.Tensor, min_std: float = 1e-3) -> tuple[torch.Tensor, torch.Tensor]:
@@ -133,15 +137,21 @@ def make_actor(
 
 
 def make_qvalue(
-    obs_size: int, n_actions: int, hidden: list[int], activation: str = "relu", out_key: str = "state_action_value"
+    obs_size: int,
+    n_actions: int,
+    hidden: list[int],
+    activation: str = "relu",
+    out_key: str = "state_action_value",
+    features: nn.Module | None = None,
 ) -> ValueOperator:
+    """Q(observation, action); ``features`` (``n_features`` wide) sees the raw observation and the action."""
     net = MLP(
-        in_features=obs_size + n_actions,
+        in_features=obs_size + n_actions + (features.n_features if features is not None else 0),
         out_features=1,
         num_cells=list(hidden),
         activation_class=ACTIVATIONS[activation],
     )
-    return ValueOperator(NormalizedMLP(net, obs_size), in_keys=["observation", "action"], out_keys=[out_key])
+    return ValueOperator(NormalizedMLP(net, obs_size, features), in_keys=["observation", "action"], out_keys=[out_key])
 
 
 def make_value(obs_size: int, hidden: list[int], activation: str = "relu") -> ValueOperator:
@@ -156,6 +166,7 @@ def make_loss(
     horizon: int,
     obs_stats: tuple[torch.Tensor, torch.Tensor] | None = None,
     projection: ObservationProjection | None = None,
+    critic_features: nn.Module | None = None,
 ):
     """Actor, ``SACLagrangianLoss`` (lambda frozen at 0 for plain SAC) and its ``SoftUpdate``.
 
@@ -163,14 +174,20 @@ def make_loss(
     loss copies the networks into its functional parameters, targets included). projection: the
     loss's networks learn on projected observations (what the replay buffer then holds, with
     ``obs_stats`` of the projected features); the returned actor is the projection followed by the
-    loss's actor, sharing its parameters, so that it reads full observations.
+    loss's actor, sharing its parameters, so that it reads full observations. critic_features: a module
+    (``gridrl.envs.features.ActionConsequences``) whose output both critics get beside the observation and
+    the action; it reads raw observations, so not with ``projection``.
     """
+    if critic_features is not None and projection is not None:
+        raise ValueError("make_loss: critic_features read raw observations; the replay buffer holds projected ones")
     hidden, act = list(algo.hidden), algo.activation
     if projection is not None:
         obs_size = projection.n_components
     actor = make_actor(obs_size, n_actions, hidden, act)
-    qvalue = make_qvalue(obs_size, n_actions, hidden, act)
-    cost_qvalue = make_qvalue(obs_size, n_actions, hidden, act, out_key="state_action_cost_value")
+    qvalue = make_qvalue(obs_size, n_actions, hidden, act, features=critic_features)
+    cost_qvalue = make_qvalue(
+        obs_size, n_actions, hidden, act, out_key="state_action_cost_value", features=critic_features
+    )
     value = make_value(obs_size, hidden, act) if algo.value_network else None
     if obs_stats is not None:
         for net in (actor, qvalue, cost_qvalue, value):

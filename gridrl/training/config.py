@@ -8,6 +8,7 @@ from pathlib import Path
 
 from omegaconf import DictConfig, OmegaConf
 
+from gridrl.envs.features import CRITIC_FEATURES
 from gridrl.envs.frequency_env import ACTION_MODES
 from gridrl.envs.transforms import C_SYS_KEYS, C_SYS_MARGIN, REWARD_VARIANTS, nominal_c_sys, safe_reward_floor
 from gridrl.errors import InputError
@@ -90,6 +91,14 @@ def validate_config(cfg: DictConfig) -> None:
     check_integer(cfg, "algo.normalize_observation", low=0)
     if OmegaConf.select(cfg, "algo.observation_projection") is not None:
         check_integer(cfg, "algo.observation_projection", low=0)
+    if OmegaConf.select(cfg, "algo.critic_features") is not None:
+        check_choice(cfg, "algo.critic_features", CRITIC_FEATURES)
+        if cfg.algo.critic_features != "none" and (OmegaConf.select(cfg, "algo.observation_projection") or 0) > 0:
+            raise ConfigError(
+                f"config algo.critic_features={cfg.algo.critic_features!r}: reads raw observations, but "
+                f"algo.observation_projection={cfg.algo.observation_projection} stores projected ones "
+                "(set one of them off)"
+            )
     if cfg.buffer.size < cfg.optim.batch_size:
         raise ConfigError(
             f"config buffer.size={cfg.buffer.size}: smaller than optim.batch_size={cfg.optim.batch_size}, "

@@ -19,6 +19,7 @@ from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from tqdm.auto import tqdm
 
+from gridrl.envs.features import ActionConsequences
 from gridrl.scenarios.dataset import DATASET_VERSION, DatasetConfig, grid_fingerprint, load_dataset, make_dataset
 from gridrl.scenarios.problem import ControlProblem
 from gridrl.training.builders import (
@@ -185,10 +186,24 @@ class Learner:
 
 
 def make_learner(
-    cfg: DictConfig, obs_size: int, n_actions: int, obs_stats, projection: ObservationProjection | None = None
+    cfg: DictConfig,
+    obs_size: int,
+    n_actions: int,
+    obs_stats,
+    projection: ObservationProjection | None = None,
+    problem: ControlProblem | None = None,
 ) -> Learner:
+    features = None
+    if cfg.algo.get("critic_features", "none") == "dc":
+        features = ActionConsequences(problem, cfg.env.action_mode)
     actor, loss, target_updater = make_loss(
-        cfg.algo, obs_size, n_actions, horizon=int(cfg.env.max_steps), obs_stats=obs_stats, projection=projection
+        cfg.algo,
+        obs_size,
+        n_actions,
+        horizon=int(cfg.env.max_steps),
+        obs_stats=obs_stats,
+        projection=projection,
+        critic_features=features,
     )
     decay = float(cfg.algo.get("policy_average_decay") or 0.0)
     return Learner(
@@ -371,7 +386,7 @@ def make_setup(cfg: DictConfig) -> Setup:
         problem,
         test,
         env_fn,
-        make_learner(cfg, obs_size, n_actions, obs_stats, projection),
+        make_learner(cfg, obs_size, n_actions, obs_stats, projection, problem),
         make_replay_buffer(cfg.buffer, cfg.optim.batch_size),
         meta,
         config,

@@ -1,0 +1,136 @@
+"""An action's DC-predicted consequences, differentiable in torch: features for the critics (beyond the paper).
+
+``ActionConsequences(problem, action_mode)(observation, action)`` maps the env's flat observation (raw, as the
+replay buffer holds it) and a batch of actions to what eq. 18 and the DC network model predict they do:
+each monitored element's loading after the action (flow / limit; above 1 is an overflow) and the change in
+system losses. A critic that sees these learns the cliff of eq. 22 (a safe decision earns E1, an overflow
+loses it) at its true place instead of smoothing it over the action space, and the actor's gradient runs
+through the network's sensitivities. On ieee118 the predicted loadings agree with the AC power flow's to
+about 0.02 (correlation 0.99, the overflow verdict on 97-99 % of random and near-optimal actions;
+``tests/test_features.py``). The deployed actor does not use them: decisions still need the observation only.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from scipy.sparse import identity
+from torch import nn
+
+from gridrl.envs.frequency_env import ACTION_MODES, observation_size
+from gridrl.errors import InputError
+from gridrl.grid.matpower import BR_R
+from gridrl.scenarios.oracle import monitored_ptdf
+from gridrl.scenarios.problem import ControlProblem
+
+#: ``algo.critic_features`` choices: none (the paper's critics) | dc (``ActionConsequences`` appended)
+CRITIC_FEATURES = ("none", "dc")
+
+
+def observation_slices(grid) -> dict[str, slice]:
+    """Where each quantity of ``observation_vector``'s layout sits in the flat observation."""
+    widths = (
+        ("bus_vm_pu", grid.n_bus),
+        ("branch_p_from_pu", grid.n_branch),
+        ("branch_q_from_pu", grid.n_branch),
+        ("gen_p_pu", grid.n_gen),
+        ("gen_q_pu", grid.n_gen),
+        ("primary_response_pu", 1),
+        ("freq_dev_hz", 1),
+        ("monitored_loading_frac", grid.n_monitored),
+    )
+    out, start = {}, 0
+    for name, width in widths:
+        out[name] = slice(start, start + width)
+        start += width
+    return out
+
+
+class ActionConsequences(nn.Module):
+    """(B, n_monitored + 1) features of (B, obs_size) raw observations and (B, n_actions) actions in [-1, 1].
+
+    Columns: the DC-predicted loading of every monitored element after the action minus 1 (0 at the limit),
+    then the predicted change in losses in units of 100 MW. The setpoints before primary response are
+    recovered from the observed outputs and the droop shares, eq. 18 (and, in ``benchmark_residual`` mode,
+    the proportional cover of what it leaves) gives the new ones, and the DC PTDF of the intact network
+    moves the observed flows by the change of every unit's output. Ties count |P_from|, flowgates the signed
+    sum, as ``ControlProblem.monitored_flow_mw``. Grids with controllable loads are refused (the observation
+    does not carry the load a shed share applies to).
+    """
+
+    def __init__(self, problem: ControlProblem, action_mode: str = "benchmark_residual"):
+        super().__init__()
+        g = problem.grid
+        if action_mode not in ACTION_MODES:
+            raise InputError(f"env.action_mode: {action_mode!r} is not one of {', '.join(ACTION_MODES)}")
+        if len(g.controllable_loads):
+            raise InputError(
+                f"algo.critic_features=dc: {g.name} has {len(g.controllable_loads)} controllable loads; the "
+                "features cover re-dispatch only (use critic_features=none)"
+            )
+        self.residual = action_mode == "benchmark_residual"
+        self.base_mva = float(g.base_mva)
+        self.obs_size = observation_size(g)
+        self.slices = observation_slices(g)
+        beta = problem.engine.beta_gen_mw_per_hz
+        gen_bus = g.gen_bus
+        mon_ptdf = monitored_ptdf(problem)[:, gen_bus]  # (n_monitored, n_gen): MW per MW of each unit
+        branch_ptdf = monitored_ptdf(problem, branch_weights=identity(g.n_branch, format="csr"))[:, gen_bus]
+        r_pu = np.where(g.branch_in_service, g.case.branch[:, BR_R], 0.0)
+        plant = g.plant_of_gen
+        tie = problem.is_tie
+        buffers = {
+            "droop_share": beta / beta.sum(),
+            "p_min_mw": g.gen_p_min_mw,
+            "p_max_mw": g.gen_p_max_mw,
+            "plant_index": np.clip(plant, 0, None),
+            "in_plant": plant >= 0,
+            "mon_ptdf": mon_ptdf,
+            "branch_ptdf": branch_ptdf,
+            "branch_r_pu": r_pu,
+            "limit_mw": problem.limit_mw,
+            "is_tie": tie,
+            "tie_branch": np.where(tie, problem.tie_branch, 0),
+        }
+        for name, value in buffers.items():
+            value = np.asarray(value)
+            dtype = torch.long if value.dtype.kind in "iu" else torch.bool if value.dtype == bool else torch.float32
+            self.register_buffer(name, torch.as_tensor(value, dtype=dtype), persistent=False)
+
+    @property
+    def n_features(self) -> int:
+        return int(self.limit_mw.shape[0]) + 1
+
+    def setpoints_mw(self, observation: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(observed outputs, setpoints after the action), both (B, n_gen) MW."""
+        s = self.slices
+        gen_p = observation[..., s["gen_p_pu"]] * self.base_mva
+        imbalance = observation[..., s["primary_response_pu"]] * self.base_mva  # (B, 1)
+        before = gen_p - self.droop_share * imbalance
+        up = (self.p_max_mw - before).clamp_min(0.0)
+        down = (before - self.p_min_mw).clamp_min(0.0)
+        share = torch.where(self.in_plant, action[..., self.plant_index], torch.zeros_like(before))
+        after = before + share * torch.where(share >= 0, up, down)
+        if self.residual:
+            rest = imbalance - (after - before).sum(-1, keepdim=True)
+            headroom = torch.where(
+                rest >= 0, (self.p_max_mw - after).clamp_min(0.0), (after - self.p_min_mw).clamp_min(0.0)
+            )
+            total = headroom.sum(-1, keepdim=True)
+            fraction = (rest.abs() / total.clamp_min(1e-6)).clamp(max=1.0)
+            after = after + torch.sign(rest) * fraction * headroom
+        return gen_p, after
+
+    def forward(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        s = self.slices
+        gen_p, after = self.setpoints_mw(observation, action)
+        move = after - gen_p
+        flow = observation[..., s["monitored_loading_frac"]] * self.limit_mw
+        branch_p = observation[..., s["branch_p_from_pu"]] * self.base_mva
+        tie_p = branch_p[..., self.tie_branch]
+        shift = move @ self.mon_ptdf.T
+        tie_flow = (tie_p + shift).abs() + flow - tie_p.abs()
+        predicted = torch.where(self.is_tie, tie_flow, flow + shift)
+        branch_shift = move @ self.branch_ptdf.T
+        loss_change_mw = (self.branch_r_pu * branch_shift * (2.0 * branch_p + branch_shift)).sum(-1) / self.base_mva
+        return torch.cat([predicted / self.limit_mw - 1.0, loss_change_mw.unsqueeze(-1) / 100.0], dim=-1)

@@ -1,0 +1,83 @@
+"""The critics' DC-predicted action consequences against the AC power flow, and their wiring into the loss."""
+
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+
+from gridrl.envs.features import ActionConsequences
+from gridrl.envs.frequency_env import FrequencyControlEnv, apply_redispatch
+from gridrl.grid import load_grid
+from gridrl.scenarios.problem import ControlProblem
+from gridrl.training.builders import make_qvalue
+from gridrl.training.config import ConfigError, validate_config
+from tests.conftest import train_cfg
+
+
+@pytest.fixture(scope="module")
+def ieee118():
+    grid = load_grid("ieee118")
+    return grid, ControlProblem(grid)
+
+
+@pytest.mark.parametrize("scale", [1.0, 0.3])
+def test_predicted_consequences_match_the_ac_power_flow(ieee118, scale):
+    """Random re-dispatches of 200 sampled ieee118 snapshots: the predicted setpoints are eq. 18's (the
+    pre-response setpoints recovered from the observation), the loadings and the loss change the AC power
+    flow's up to the DC model's error, and the overflow verdict mostly the same."""
+    grid, problem = ieee118
+    n = 200
+    env = FrequencyControlEnv(grid, batch_size=(n,), seed=3, problem=problem, action_mode="benchmark_residual")
+    features = ActionConsequences(problem, "benchmark_residual")
+    td = env.reset()
+    action = scale * np.random.default_rng(0).uniform(-1.0, 1.0, (n, grid.n_plant))
+    imbalance = td["imbalance_mw"].reshape(-1).double().numpy()
+    setpoint, _ = apply_redispatch(
+        problem, action, env._setpoint.copy(), np.zeros((n, 1)), np.zeros((n, 1)), imbalance, "benchmark_residual"
+    )
+    act = torch.as_tensor(action, dtype=torch.float32)
+    _, predicted_setpoint = features.setpoints_mw(td["observation"], act)
+    assert np.abs(predicted_setpoint.double().numpy() - setpoint).max() < 10.0  # MW, of moves up to 1,000s
+    out = features(td["observation"], act).double().numpy()
+    assert out.shape == (n, grid.n_monitored + 1) and features.n_features == grid.n_monitored + 1
+    td["action"] = act
+    after = env.step(td)["next"]
+    loading = after["monitored_loading_frac"].double().numpy()
+    loss_change = (after["loss_mw"] - td["loss_mw"]).reshape(-1).double().numpy()
+    assert np.abs(out[:, :-1] + 1.0 - loading).mean() < 0.05
+    assert np.corrcoef(out[:, :-1].ravel(), loading.ravel())[0, 1] > 0.99
+    assert ((out[:, :-1] > 0).any(1) == (loading > 1.0).any(1)).mean() >= 0.95
+    assert np.corrcoef(100.0 * out[:, -1], loss_change)[0, 1] > 0.99
+
+
+def test_critic_with_features_passes_gradients_to_the_action(ieee118):
+    grid, problem = ieee118
+    env = FrequencyControlEnv(grid, batch_size=(8,), seed=1, problem=problem, action_mode="benchmark_residual")
+    obs = env.reset()["observation"]
+    features = ActionConsequences(problem, "benchmark_residual")
+    q = make_qvalue(obs.shape[-1], grid.n_plant, [32], features=features)
+    action = torch.zeros(8, grid.n_plant, requires_grad=True)
+    value = q(TensorDict({"observation": obs, "action": action}, [8]))["state_action_value"]
+    value.sum().backward()
+    assert value.shape == (8, 1) and torch.isfinite(action.grad).all() and action.grad.abs().sum() > 0
+    # the features change with the action: moving every plant up shifts the predicted flows
+    up = features(obs, torch.ones(8, grid.n_plant)) - features(obs, torch.zeros(8, grid.n_plant))
+    assert up.abs().max() > 0.01
+
+
+def test_critic_features_config_is_checked(tmp_path):
+    with pytest.raises(ConfigError, match=r"algo.critic_features='exact': must be one of \['none', 'dc'\]"):
+        validate_config(train_cfg(tmp_path, "algo.critic_features=exact"))
+    with pytest.raises(ConfigError, match=r"algo.critic_features='dc': reads raw observations") as err:
+        validate_config(train_cfg(tmp_path, "algo.critic_features=dc", "algo.observation_projection=16"))
+    assert "\n" not in str(err.value)
+    validate_config(train_cfg(tmp_path, "algo.critic_features=dc"))
+
+
+def test_short_training_with_critic_features(tmp_path):
+    """The train recipe runs with critic_features=dc (ieee39, seconds)."""
+    from gridrl.training.loop import train
+
+    cfg = train_cfg(tmp_path, "algo.critic_features=dc", "collector.total_frames=512", "eval.every_frames=512")
+    result = train(cfg, tmp_path / "run")
+    assert np.isfinite(result["mean_return"]) and result["dropped_nonfinite_transitions"] == 0
