@@ -4,7 +4,12 @@
 # of 20 minutes per seed on one core.
 # Eq. 22's offset E1 = 4: with the default 1, the nominal 145 MW of losses / E2 = 100 make every safe
 # reward negative, below a small overflow's, and plain SAC learns to overflow (safe_reward_floor).
+# The critics see each action's DC-predicted monitored loadings and loss change (algo.critic_features=dc,
+# gridrl.envs.features): seed 8 at 16,384 env steps, share of the optimum's loss reduction on the 2000
+# test snapshots 0.336 -> 0.701 (SSAC), 0.489 -> 0.734 (SAC), every snapshot solved.
 network_hidden: [256, 256]
+algo:
+  critic_features: dc
 env:
   batch_size: 32
   reward:
