@@ -31,8 +31,9 @@ def _rows(run_dir):
         return [{k: v for k, v in row.items() if k != "seconds"} for row in csv.DictReader(f)]
 
 
-def test_killed_run_resumes_to_the_uninterrupted_result(tmp_path, monkeypatch):
-    cfg = train_cfg(tmp_path, *RUN)
+@pytest.mark.parametrize("critic_features", ["none", "dc"])
+def test_killed_run_resumes_to_the_uninterrupted_result(tmp_path, monkeypatch, critic_features):
+    cfg = train_cfg(tmp_path, *RUN, f"algo.critic_features={critic_features}")
     whole = loop.train(cfg, tmp_path / "whole")
 
     real_save, calls = loop.save_checkpoint, []
