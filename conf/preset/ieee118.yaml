@@ -6,7 +6,8 @@
 # reward negative, below a small overflow's, and plain SAC learns to overflow (safe_reward_floor).
 # The critics see each action's DC-predicted monitored loadings and loss change (algo.critic_features=dc,
 # gridrl.envs.features): seed 8 at 16,384 env steps, share of the optimum's loss reduction on the 2000
-# test snapshots 0.336 -> 0.701 (SSAC), 0.489 -> 0.734 (SAC), every snapshot solved.
+# test snapshots 0.336 -> 0.701 (SSAC), 0.489 -> 0.734 (SAC), every snapshot solved; the five seeds at 28,672
+# steps 0.62-0.75 (SSAC) and 0.70-0.77 (SAC) (docs/results/ieee118).
 network_hidden: [256, 256]
 algo:
   critic_features: dc
