@@ -11,9 +11,11 @@ from functools import cached_property
 from pathlib import Path
 
 import numpy as np
+from scipy.sparse import csr_matrix
 
 from gridrl.grid.matpower import (
     BR_STATUS,
+    BR_X,
     BUS_I,
     BUS_TYPE,
     F_BUS,
@@ -27,6 +29,7 @@ from gridrl.grid.matpower import (
     QD,
     RATE_A,
     T_BUS,
+    TAP,
     MatpowerCase,
 )
 
@@ -233,6 +236,23 @@ class Grid:
     @property
     def branch_to_bus(self) -> np.ndarray:
         return self.bus_row(self.case.branch[:, T_BUS])
+
+    @cached_property
+    def branch_incidence(self) -> csr_matrix:
+        """(n_branch, n_bus) signed incidence of the DC model: +1 at a branch's from bus, -1 at its to bus."""
+        n = self.n_branch
+        rows, ends = np.r_[np.arange(n), np.arange(n)], np.r_[self.branch_from_bus, self.branch_to_bus]
+        return csr_matrix((np.r_[np.ones(n), -np.ones(n)], (rows, ends)), shape=(n, self.n_bus))
+
+    def dc_susceptance_pu(self, outage: int = -1) -> np.ndarray:
+        """(n_branch,) DC branch susceptances 1 / (x tap) (p.u.), 0 for branches out of service and for the
+        branch row ``outage`` (-1: none)."""
+        branch = self.case.branch
+        in_service = self.branch_in_service.copy()
+        if outage >= 0:
+            in_service[outage] = False
+        tap = np.where(branch[:, TAP] == 0, 1.0, branch[:, TAP])
+        return np.where(in_service, 1.0 / (branch[:, BR_X] * tap), 0.0)
 
     @property
     def gen_p_max_mw(self) -> np.ndarray:

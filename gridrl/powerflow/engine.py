@@ -27,7 +27,7 @@ from scipy.sparse import csr_matrix, diags
 from scipy.sparse.linalg import splu
 
 from gridrl.grid import Grid
-from gridrl.grid.matpower import BR_R, BR_X, BS, BUS_TYPE, GS, REF_BUS_TYPE, SHIFT, TAP, VA, VM
+from gridrl.grid.matpower import BR_R, BS, BUS_TYPE, GS, REF_BUS_TYPE, SHIFT, TAP, VA, VM
 
 with warnings.catch_warnings():
     warnings.simplefilter("ignore")
@@ -194,11 +194,8 @@ class PowerFlowEngine:
         self._bus_incidence = csr_matrix((np.ones(2 * n_br), (ends, np.arange(2 * n_br))), shape=(grid.n_bus, 2 * n_br))
         self._case_of_sweep_branch = np.argsort(self._sweep_order)  # case row -> position in the sweep's order
         # DC response (dc_warm_start, dc_loss_change_mw): per outage the LU of the reduced susceptance matrix
-        # and the branch susceptances; injections onto buses as matrices
-        self._dc_lu: dict[int, object] = {}
-        self._dc_b: dict[int, np.ndarray] = {}
-        rows = np.r_[np.arange(n_br), np.arange(n_br)]  # (n_branch, n_bus) signed: +1 at the from end, -1 at the to end
-        self._dc_incidence = csr_matrix((np.r_[np.ones(n_br), -np.ones(n_br)], (rows, ends)), shape=(n_br, grid.n_bus))
+        # (None for an island without the reference bus) and the branch susceptances; injections onto buses
+        self._dc: dict[int, tuple[object, np.ndarray]] = {}
         self._branch_r_pu = case.branch[:, BR_R]
 
         def onto(bus: np.ndarray) -> csr_matrix:  # (n_bus, n_elements) 0/1: element values summed per bus
@@ -285,10 +282,10 @@ class PowerFlowEngine:
         angles = self._dc_angles(result, inputs, mean=False)
         if angles is None:
             return None
-        b = self._dc_b[int(inputs.branch_outage[0])]
+        b = self._dc[int(inputs.branch_outage[0])][1]
         base = self.grid.base_mva
         flow = (result.branch_p_from_mw[0] - result.branch_p_to_mw[0]) / (2 * base)  # p.u., from -> to
-        moved = flow + (self._dc_incidence @ angles.T).T * b
+        moved = flow + (self.grid.branch_incidence @ angles.T).T * b
         return ((moved**2 - flow**2) @ self._branch_r_pu) * base
 
     def _dc_angles(self, result: PowerFlowResult, inputs: PowerFlowInputs, mean: bool) -> np.ndarray | None:
@@ -298,12 +295,11 @@ class PowerFlowEngine:
         reduced susceptance matrix of the first row's outage (factorised once per outage)."""
         g = self.grid
         outage = int(inputs.branch_outage[0])
-        if outage not in self._dc_lu:
-            if len(self._dc_lu) > 8:
-                self._dc_lu.clear()
-                self._dc_b.clear()
-            self._dc_lu[outage] = self._dc_factor(outage)
-        lu = self._dc_lu[outage]
+        if outage not in self._dc:
+            if len(self._dc) > 8:
+                self._dc.clear()
+            self._dc[outage] = self._dc_factor(outage)
+        lu = self._dc[outage][0]
         if lu is None:
             return None
         gen = np.where(self._gen_on, inputs.gen_p_mw, 0.0)
@@ -318,21 +314,17 @@ class PowerFlowEngine:
         angles[:, keep] = lu.solve(np.ascontiguousarray(change[:, keep].T / g.base_mva)).T
         return angles
 
-    def _dc_factor(self, outage: int):
-        g, branch = self.grid, self.grid.case.branch
-        in_service = g.branch_in_service.copy()
-        if outage >= 0:
-            in_service[outage] = False
-        tap = np.where(branch[:, TAP] == 0, 1.0, branch[:, TAP])
-        b = np.where(in_service, 1.0 / (branch[:, BR_X] * tap), 0.0)
-        self._dc_b[outage] = b
-        incidence, keep = self._dc_incidence, self._dc_keep
+    def _dc_factor(self, outage: int) -> tuple[object, np.ndarray]:
+        """(LU of the reduced susceptance matrix or None for an island without the reference bus, the branch
+        susceptances) of the branch row ``outage`` out."""
+        b = self.grid.dc_susceptance_pu(outage)
+        incidence, keep = self.grid.branch_incidence, self._dc_keep
         b_bus = (incidence[:, keep].T @ diags(b) @ incidence[:, keep]).tocsc()
         isolated = np.asarray(b_bus.diagonal() == 0)  # buses no in-service branch reaches: left where they are
         try:
-            return splu((b_bus + diags(isolated.astype(float))).tocsc())
+            return splu((b_bus + diags(isolated.astype(float))).tocsc()), b
         except RuntimeError:  # an island without the reference bus: no DC angles, the plain start
-            return None
+            return None, b
 
     # ------------------------------------------------------------------ solve
     def solve(

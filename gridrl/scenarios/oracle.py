@@ -46,7 +46,7 @@ import numpy as np
 from scipy.sparse import csc_matrix, csr_matrix
 from scipy.sparse.linalg import splu
 
-from gridrl.grid.matpower import BR_X, BUS_TYPE, REF_BUS_TYPE, TAP, branch_admittances
+from gridrl.grid.matpower import BUS_TYPE, REF_BUS_TYPE, branch_admittances
 from gridrl.powerflow import PowerFlowInputs, PowerFlowResult
 from gridrl.scenarios.problem import ControlProblem
 
@@ -57,22 +57,8 @@ _INF = highspy.kHighsInf
 def _dc_parts(problem: ControlProblem, outage: int):
     """Branch susceptances (n_branch,), the (n_branch, n_bus) incidence and the reference bus row."""
     g = problem.grid
-    x = g.case.branch[:, BR_X]
-    tap = np.where(g.case.branch[:, TAP] == 0, 1.0, g.case.branch[:, TAP])
-    in_service = g.branch_in_service.copy()
-    if outage >= 0:
-        in_service[outage] = False
-    b = np.where(in_service, 1.0 / (x * tap), 0.0)
-    n_br, n_bus = g.n_branch, g.n_bus
-    incidence = csr_matrix(
-        (
-            np.r_[np.ones(n_br), -np.ones(n_br)],
-            (np.r_[np.arange(n_br), np.arange(n_br)], np.r_[g.branch_from_bus, g.branch_to_bus]),
-        ),
-        shape=(n_br, n_bus),
-    )
     ref = int(np.flatnonzero(g.case.bus[:, BUS_TYPE] == REF_BUS_TYPE)[0])
-    return b, incidence, ref
+    return g.dc_susceptance_pu(outage), g.branch_incidence, ref
 
 
 def dc_ptdf(problem: ControlProblem, outage: int = -1) -> np.ndarray:
