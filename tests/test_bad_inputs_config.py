@@ -27,6 +27,9 @@ TRAIN_CONFIGS = [  # override, what the message must say
     ("optim.lr=fast", r"optim.lr='fast': must be a finite number > 0"),
     ("optim.lr=-0.001", r"optim.lr=-0.001: must be a finite number > 0"),
     ("optim.lr_end=nan", r"optim.lr_end=nan: must be a finite number > 0 or null"),
+    ("algo.greedy_updates=-1", r"algo.greedy_updates=-1: must be an integer >= 0"),
+    ("algo.greedy_lr=0", r"algo.greedy_lr=0: must be a finite number > 0"),
+    ("algo.greedy_cost_weight=-1", r"algo.greedy_cost_weight=-1: must be a finite number >= 0"),
     ("algo.lagrange_lr=x", r"algo.lagrange_lr='x': must be a finite number > 0 or null"),
     ("algo.cost_limit=-1", r"algo.cost_limit=-1: must be a finite number >= 0"),
     ("algo.policy_average_decay=1.0", r"algo.policy_average_decay=1.0: must be a finite number >= 0 and < 1"),
@@ -39,6 +42,11 @@ TRAIN_CONFIGS = [  # override, what the message must say
     ("time_budget_s=-5", r"time_budget_s=-5: must be a finite number >= 0"),
     ("dataset.path=/nonexistent/dataset", r"dataset.path='/nonexistent/dataset': no such dataset"),
 ]
+
+
+def test_greedy_improvement_with_a_projection_is_refused(tmp_path):
+    with pytest.raises(ConfigError, match=r"algo.greedy_updates=10: the replay buffer holds projected observations"):
+        validate_config(train_cfg(tmp_path, "algo.greedy_updates=10", "algo.observation_projection=16"))
 
 
 @pytest.mark.parametrize("override, message", TRAIN_CONFIGS, ids=[o for o, _ in TRAIN_CONFIGS])

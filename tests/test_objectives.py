@@ -720,3 +720,60 @@ def test_projected_lambda_follows_eq16_and_unwinds_within_bounded_updates():
         unwind.append(ssac.lagrange.item())
     assert min(unwind) >= 0.0
     assert unwind[bound - 1] == 0.0 and unwind[bound - 2] > 0.0  # N = ceil(peak / (sigma c_bar)), not sooner
+
+
+# --------------------------------------------------------------------------- greedy improvement
+
+
+def min_qvalue(loss, td, action):
+    """min_i Q_i(s, action), computed module by module (no vmap)."""
+    values = []
+    for i in range(loss.num_qvalue_nets):
+        with loss.qvalue_network_params[i].to_module(loss.qvalue_network):
+            values.append(loss.qvalue_network(td.select("observation").set("action", action))["state_action_value"])
+    return torch.stack(values).min(0)[0].squeeze(-1)
+
+
+def deterministic_action(actor, td):
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        return actor(td.select("observation").copy())["action"]
+
+
+@pytest.mark.parametrize("cost_weight", [0.0, 2.0])
+def test_greedy_actor_loss_is_the_critics_value_at_the_deterministic_action(cost_weight):
+    loss, td = make_loss(), make_batch()
+    actor = make_actor()
+    actor(td.select("observation").copy())  # materialise
+    action = deterministic_action(actor, td)
+    expected = (-min_qvalue(loss, td, action) + cost_weight * max_cost_qvalue(loss, td, action)).mean()
+    got = loss.greedy_actor_loss(actor, td, cost_weight)
+    torch.testing.assert_close(got, expected)
+    got.backward()  # the actor's parameters get the gradient, the critics none
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in actor.parameters())
+    assert all(p.grad is None for p in loss.qvalue_network_params.values(True, True))
+
+
+def test_greedy_steps_raise_the_critics_value_and_the_cost_weight_lowers_the_cost():
+    loss, td = make_loss(), make_batch()
+    results = {}
+    for weight in (0.0, 5.0):
+        torch.manual_seed(1)
+        actor = make_actor()
+        actor(td.select("observation").copy())
+        start = deterministic_action(actor, td).detach()
+        optim = torch.optim.Adam(actor.parameters(), lr=1e-2)
+        for _ in range(200):
+            optim.zero_grad()
+            loss.greedy_actor_loss(actor, td, weight).backward()
+            optim.step()
+        action = deterministic_action(actor, td).detach()
+        with torch.no_grad():
+            results[weight] = (
+                min_qvalue(loss, td, start).mean(),
+                min_qvalue(loss, td, action).mean(),
+                max_cost_qvalue(loss, td, action).mean(),
+            )
+    q_start, q_plain, cost_plain = results[0.0]
+    _, _, cost_weighted = results[5.0]
+    assert q_plain > q_start + 0.05  # the critics' value of the deterministic action rose
+    assert cost_weighted < cost_plain - 0.05  # weighing the cost critic in trades value for cost

@@ -52,3 +52,42 @@ def test_short_training_beats_random_policy(tmp_path):
     assert resumed["train_frames"] >= 2560
     state = read_checkpoint(ckpt)
     assert state["progress"]["frames"] >= 2560 and state["progress"]["history"][0]["frames"] == 1024
+
+
+def test_greedy_improvement_kept_when_validated_undone_when_not_and_never_repeated(tmp_path):
+    import shutil
+
+    def policy_weights(run):
+        return torch.load(run / "policy.pt", weights_only=True)["actor"]
+
+    small = ("seed=3", "collector.total_frames=1024", "algo.greedy_validation=100", "algo.greedy_checks=2")
+    run = tmp_path / "run"
+    trained = train(_cfg(tmp_path, *small), run)
+    assert trained["greedy"] is None
+    before = policy_weights(run)
+    wrecked = tmp_path / "wrecked"
+    shutil.copytree(run, wrecked)
+
+    # a finished run launched again with greedy updates: no more env steps, the improvement only
+    cfg = _cfg(tmp_path, *small, "algo.greedy_updates=40", "algo.greedy_lr=1e-4")
+    result = train(cfg, run)
+    greedy = result["greedy"]
+    assert result["train_frames"] == 1024 and greedy["updates"] == 40 and greedy["cost_weight"] == 1.0
+    assert greedy["updates_kept"] in (20, 40)  # this seed's first round validates
+    assert greedy["objective_after"] > greedy["objective_before"]
+    assert greedy["validation_loss_mw_after"] < greedy["validation_loss_mw_before"]
+    improved = policy_weights(run)
+    assert any(not torch.equal(before[k], improved[k]) for k in before)
+    state = read_checkpoint(run / "checkpoint.pt")
+    assert state["progress"]["greedy"] == greedy and state["progress"]["frames"] == 1024
+
+    # launched once more, it neither collects nor improves again
+    again = train(cfg, run)
+    assert again["train_frames"] == 1024 and again["greedy"] == greedy
+    assert read_checkpoint(run / "checkpoint.pt")["progress"]["history"] == state["progress"]["history"]
+    assert all(torch.equal(improved[k], v) for k, v in policy_weights(run).items())
+
+    # steps far too large fail the validation from the first round: the policy is left as it was
+    result = train(_cfg(tmp_path, *small, "algo.greedy_updates=20", "algo.greedy_lr=10"), wrecked)
+    assert result["greedy"]["updates_kept"] == 0 and result["greedy"]["updates"] == 10
+    assert all(torch.equal(before[k], v) for k, v in policy_weights(wrecked).items())

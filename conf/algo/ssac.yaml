@@ -23,3 +23,9 @@ lagrange_init: 0.0
 lagrange_updater: projected  # projected (eq. 16: lambda += sigma (J_c - C_bar), clamped) | gradient (Adam) | pid
 lagrange_lr: 0.1          # sigma; with c_bar 0.01 a safe policy unwinds lambda by 0.001 per update
 lagrange_max: 5.0         # upper clamp (anti-windup): back to 0 within 5000 updates once safe
+greedy_updates: 0         # > 0: after the last collection, this many deterministic actor updates on the final
+                          #   critics, without the entropy term (beyond the paper; gridrl.training.loop.greedy_improvement)
+greedy_lr: 1.0e-4
+greedy_checks: 4          # in this many rounds, each kept only if it solves as many validation snapshots
+greedy_validation: 1000   #   (of this many, drawn from the training distribution with their own seed) at lower losses
+greedy_cost_weight: 1.0   # SSAC: weight of the cost critic in them (plain SAC: 0, its own objective)

@@ -474,6 +474,28 @@ class SACLagrangianLoss(SACLoss):
             "cost_qvalue": max_cost_qvalue.detach(),
         }
 
+    def greedy_actor_loss(
+        self, actor: TensorDictModule, tensordict: TensorDictBase, cost_weight: float = 0.0
+    ) -> Tensor:
+        r"""Deterministic improvement of ``actor`` on the learned critics (beyond the paper):
+        :math:`\operatorname{mean}_s [-\min_i Q_i(s, \mu(s)) + w \max_j Q_c^j(s, \mu(s))]` with
+        :math:`\mu` the actor's deterministic action (what is evaluated and deployed) and ``cost_weight`` w.
+        No entropy term: the stochastic policy's mean keeps a margin to the critics' maximum that only its
+        exploration noise needs. Critics detached; ``actor`` reads ``tensordict``'s observation (a module
+        with its own parameters, e.g. the Polyak-averaged actor)."""
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            action = actor(tensordict.select(*actor.in_keys, strict=False).copy())[self.tensor_keys.action]
+        td_q = tensordict.select(*self.qvalue_network.in_keys, strict=False)
+        td_q.set(self.tensor_keys.action, action)
+        td_q = self._vmap_qnetworkN0(td_q, self.qvalue_network_params.detach())
+        loss = -td_q.get(self.tensor_keys.state_action_value).min(0)[0].squeeze(-1)
+        if cost_weight:
+            td_qc = tensordict.select(*self.cost_qvalue_network.in_keys, strict=False)
+            td_qc.set(self.tensor_keys.action, action)
+            td_qc = self._vmap_cost_qnetworkN0(td_qc, self.cost_qvalue_network_params.detach())
+            loss = loss + cost_weight * td_qc.get(self.tensor_keys.state_action_cost_value).max(0)[0].squeeze(-1)
+        return loss.mean()
+
     def _compute_cost_target(self, tensordict: TensorDictBase) -> Tensor:
         with torch.no_grad():
             next_tensordict = tensordict.get("next").copy()

@@ -349,6 +349,7 @@ def make_report(
                 "train_frames": trained.get("train_frames"),
                 "train_seconds": trained.get("train_seconds"),
                 "peak_rss_mb": trained.get("peak_rss_mb"),
+                "greedy": trained.get("greedy"),  # the final greedy improvement's figures (algo.greedy_updates)
                 "train_command": _train_command(run),
                 **({"float16_vs_float32": half_check} if half else {}),
             }

@@ -4,6 +4,7 @@ run continues (not replays) its own course."""
 
 from __future__ import annotations
 
+import copy
 import csv
 import json
 import resource
@@ -42,7 +43,7 @@ from gridrl.training.checkpoint import (
     save_checkpoint,
     save_policy,
 )
-from gridrl.training.config import annealed_lr, check_reward_offset, grid_from_cfg, validate_config
+from gridrl.training.config import ConfigError, annealed_lr, check_reward_offset, grid_from_cfg, validate_config
 from gridrl.training.evaluation import decision_time_ms, evaluate_policy, hardware
 from gridrl.training.imitation import labelled_rows, oracle_demonstrations, pretrain_actor
 from gridrl.training.projection import ObservationProjection, fit_projection
@@ -244,6 +245,13 @@ class Progress:
     train_cost: float = 0.0
     dropped: int = 0
     bc: dict | None = None  # the behaviour-cloning warm start's figures (``bc.dataset``), None without one
+    greedy: dict | None = None  # the final greedy improvement's figures (``algo.greedy_updates``), once done
+
+    def complete(self, cfg: DictConfig) -> bool:
+        """The run has collected what its config allows (frames, or the time budget at an evaluation)."""
+        budget = float(cfg.time_budget_s)
+        over_time = budget > 0 and bool(self.history) and self.history[-1]["seconds"] > budget
+        return self.frames >= int(cfg.collector.total_frames) or over_time
 
     def collect(self, batch: TensorDict, buffer, loss, cost_estimate: str, projection=None) -> int:
         """Put the finite transitions of ``batch`` into ``buffer`` (both observations through ``projection``
@@ -502,7 +510,7 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
         disable=not cfg.progress,
     )
     last: dict = {}
-    for batch in collector:
+    for batch in () if progress.complete(cfg) else collector:  # a finished run resumed collects nothing more
         bar.update(progress.collect(batch, buffer, learner.loss, cfg.algo.cost_estimate, learner.projection))
         if len(buffer) >= int(cfg.optim.batch_size) and progress.frames >= warmup_frames:
             learner.optim.param_groups[0]["lr"] = annealed_lr(cfg, progress.frames, time.perf_counter() - start)
@@ -516,25 +524,116 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
             progress.history.append(row)
             log.write(row)
             bar.set_postfix(success=f"{row['eval_success_rate']:.3f}", lam=f"{row['lagrange']:.3f}")
-            save_checkpoint(
-                run_dir / CHECKPOINT,
-                {
-                    "learner": learner.state_dict(),
-                    "progress": vars(progress),
-                    "torch_rng": torch.get_rng_state(),
-                    "env": collector_snapshot_state(collector),
-                    "meta": setup.meta,
-                    "config": setup.config,
-                    "buffer": buffer_state(buffer, keep_data=bool(cfg.checkpoint.save_buffer)),
-                },
-            )
+            checkpoint(run_dir, setup, progress, collector)
             setup.problem.engine.reset_solvers()  # what follows depends on the checkpoint only, resumed or not
             if float(cfg.time_budget_s) > 0 and row["seconds"] > float(cfg.time_budget_s):
                 break
     bar.close()
+    if int(cfg.algo.get("greedy_updates") or 0) > 0 and progress.greedy is None:
+        progress.greedy = greedy_improvement(cfg, setup)
+        checkpoint(run_dir, setup, progress, collector)
     collector.shutdown()
     log.close()
     return finish(cfg, run_dir, setup, progress, start)
+
+
+def checkpoint(run_dir: Path, setup: Setup, progress: Progress, collector) -> None:
+    """Everything a killed run continues from, written atomically."""
+    save_checkpoint(
+        run_dir / CHECKPOINT,
+        {
+            "learner": setup.learner.state_dict(),
+            "progress": vars(progress),
+            "torch_rng": torch.get_rng_state(),
+            "env": collector_snapshot_state(collector),
+            "meta": setup.meta,
+            "config": setup.config,
+            "buffer": buffer_state(setup.buffer, keep_data=bool(setup.config["checkpoint"]["save_buffer"])),
+        },
+    )
+
+
+def validation_split(cfg: DictConfig, setup: Setup) -> TensorDict:
+    """``algo.greedy_validation`` snapshots of the training distribution drawn with their own seed (neither the
+    test split's nor the run's), cached beside the test split: what the greedy improvement is checked on."""
+    n, seed = int(cfg.algo.greedy_validation), 1_000_000 + int(cfg.seed)
+    out = Path(cfg.dataset.cache_dir) / f"{setup.grid.name}_val{n}_s{seed}"
+    config = DatasetConfig(
+        n_snapshots=n + 1,
+        test_size=n,
+        seed=seed,
+        oracle=False,
+        n_workers=1,
+        freq_tolerance_hz=float(cfg.env.freq_tolerance_hz),
+    )
+    fingerprint = grid_fingerprint(setup.problem)
+    if not _cache_is_current(out, config, fingerprint):
+        make_dataset(setup.grid, config, out_dir=out, progress=False, restart=True)
+    return load_dataset(out)[1]
+
+
+def greedy_improvement(cfg: DictConfig, setup: Setup) -> dict:
+    """Deterministic improvement of the evaluated policy on the final critics (beyond the paper): Adam steps
+    on ``SACLagrangianLoss.greedy_actor_loss`` over replay batches, ``algo.greedy_updates`` in all, in
+    ``algo.greedy_checks`` rounds, each checked on a validation split (``validation_split``). A round is kept
+    while the policy solves at least as many validation snapshots as before the first and at lower losses;
+    the first round that solves fewer ends it, and the policy returns to the last kept round. SSAC weighs its
+    cost critic in by ``algo.greedy_cost_weight``; plain SAC keeps its own objective (weight 0)."""
+    learner, n, rounds = setup.learner, int(cfg.algo.greedy_updates), int(cfg.algo.greedy_checks)
+    if len(setup.buffer) < int(cfg.optim.batch_size):
+        raise ConfigError(
+            f"config algo.greedy_updates={n}: the replay buffer holds {len(setup.buffer)} transitions, fewer than "
+            f"a batch (a run resumed from a checkpoint saved with checkpoint.save_buffer=false)"
+        )
+    weight = float(cfg.algo.greedy_cost_weight) if cfg.algo.safe else 0.0
+    policy, validation = learner.policy, validation_split(cfg, setup)
+
+    def check() -> tuple[float, float]:
+        result = evaluate_policy(policy, setup.grid, setup.problem, validation, cfg.env)
+        return result["success_rate"], result["mean_loss_mw"]
+
+    params = list(policy.parameters())
+    grad_before = [p.requires_grad for p in params]
+    for p in params:
+        p.requires_grad_(True)
+    optim = torch.optim.Adam(params, lr=float(cfg.algo.greedy_lr))
+    probe = setup.buffer.sample()
+    with torch.no_grad():
+        objective_before = -float(learner.loss.greedy_actor_loss(policy, probe, weight))
+    success_before, loss_before = check()
+    kept, best_loss, best_state, done = 0, loss_before, copy.deepcopy(policy.state_dict()), 0
+    for r in range(rounds):
+        for _ in range(n // rounds + (1 if r < n % rounds else 0)):
+            loss = learner.loss.greedy_actor_loss(policy, setup.buffer.sample(), weight)
+            optim.zero_grad()
+            loss.backward()
+            optim.step()
+            done += 1
+        success, mean_loss = check()
+        if success < success_before:
+            break
+        if mean_loss < best_loss:
+            kept, best_loss, best_state = done, mean_loss, copy.deepcopy(policy.state_dict())
+    policy.load_state_dict(best_state)
+    for p, flag in zip(params, grad_before):
+        p.requires_grad_(flag)
+    with torch.no_grad():
+        objective_after = -float(learner.loss.greedy_actor_loss(policy, probe, weight))
+    print(
+        f"greedy improvement: {kept} of {done} updates kept, objective {objective_before:.4f} -> "
+        f"{objective_after:.4f}, validation losses {loss_before:.2f} -> {best_loss:.2f} MW"
+    )
+    return {
+        "updates": done,
+        "updates_kept": kept,
+        "cost_weight": weight,
+        "objective_before": objective_before,
+        "objective_after": objective_after,
+        "validation_snapshots": int(validation.batch_size[0]),
+        "validation_success_rate": success_before,
+        "validation_loss_mw_before": loss_before,
+        "validation_loss_mw_after": best_loss,
+    }
 
 
 def collector_snapshot_state(collector) -> dict | None:
@@ -559,6 +658,7 @@ def finish(cfg, run_dir: Path, setup: Setup, progress: Progress, start: float) -
         dropped_nonfinite_transitions=progress.dropped,
         peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,  # Linux reports KiB
         bc=progress.bc,
+        greedy=progress.greedy,
         train_seconds=progress.history[-1]["seconds"] if progress.history else time.perf_counter() - start,
     )
     np.savez(run_dir / "eval_per_snapshot.npz", **final.pop("per_snapshot"))
