@@ -87,7 +87,9 @@ def test_greedy_improvement_kept_when_validated_undone_when_not_and_never_repeat
     assert read_checkpoint(run / "checkpoint.pt")["progress"]["history"] == state["progress"]["history"]
     assert all(torch.equal(improved[k], v) for k, v in policy_weights(run).items())
 
-    # steps far too large fail the validation from the first round: the policy is left as it was
+    # steps far too large fail the validation from the first round, taken four times with the cost weight
+    # 1, 4, 16, 64: the policy is left as it was
     result = train(_cfg(tmp_path, *small, "algo.greedy_updates=20", "algo.greedy_lr=10"), wrecked)
-    assert result["greedy"]["updates_kept"] == 0 and result["greedy"]["updates"] == 10
+    greedy = result["greedy"]
+    assert greedy["updates_kept"] == 0 and greedy["updates"] == 40 and greedy["cost_weight_final"] == 64.0
     assert all(torch.equal(before[k], v) for k, v in policy_weights(wrecked).items())

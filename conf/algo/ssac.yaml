@@ -29,3 +29,4 @@ greedy_lr: 1.0e-4
 greedy_checks: 4          # in this many rounds, each kept only if it solves as many validation snapshots
 greedy_validation: 1000   #   (of this many, drawn from the training distribution with their own seed) at lower losses
 greedy_cost_weight: 1.0   # SSAC: weight of the cost critic in them (plain SAC: 0, its own objective)
+greedy_retries: 3         # SSAC: a round that solves fewer is taken again with 4x the cost weight, this many times

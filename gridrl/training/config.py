@@ -120,6 +120,7 @@ def validate_config(cfg: DictConfig) -> None:
     check_integer(cfg, "algo.greedy_updates", low=0)
     check_number(cfg, "algo.greedy_lr", low=0, open_low=True)
     check_integer(cfg, "algo.greedy_checks", low=1)
+    check_integer(cfg, "algo.greedy_retries", low=0)
     check_integer(cfg, "algo.greedy_validation", low=1)
     check_number(cfg, "algo.greedy_cost_weight", low=0)
     if cfg.algo.greedy_updates and (OmegaConf.select(cfg, "algo.observation_projection") or 0) > 0:

@@ -578,7 +578,9 @@ def greedy_improvement(cfg: DictConfig, setup: Setup) -> dict:
     ``algo.greedy_checks`` rounds, each checked on a validation split (``validation_split``). A round is kept
     while the policy solves at least as many validation snapshots as before the first and at lower losses;
     the first round that solves fewer ends it, and the policy returns to the last kept round. SSAC weighs its
-    cost critic in by ``algo.greedy_cost_weight``; plain SAC keeps its own objective (weight 0)."""
+    cost critic in by ``algo.greedy_cost_weight`` and, up to ``algo.greedy_retries`` times, takes a round that
+    solves fewer again from its start with four times the weight; plain SAC keeps its own objective (weight 0).
+    ``updates`` counts every step taken, undone ones included; ``updates_kept`` those in the returned policy."""
     learner, n, rounds = setup.learner, int(cfg.algo.greedy_updates), int(cfg.algo.greedy_checks)
     if len(setup.buffer) < int(cfg.optim.batch_size):
         raise ConfigError(
@@ -601,19 +603,29 @@ def greedy_improvement(cfg: DictConfig, setup: Setup) -> dict:
     with torch.no_grad():
         objective_before = -float(learner.loss.greedy_actor_loss(policy, probe, weight))
     success_before, loss_before = check()
-    kept, best_loss, best_state, done = 0, loss_before, copy.deepcopy(policy.state_dict()), 0
-    for r in range(rounds):
-        for _ in range(n // rounds + (1 if r < n % rounds else 0)):
-            loss = learner.loss.greedy_actor_loss(policy, setup.buffer.sample(), weight)
+    kept, best_loss, best_state, done, applied = 0, loss_before, copy.deepcopy(policy.state_dict()), 0, 0
+    retries, cost_weight, r = (int(cfg.algo.greedy_retries) if weight > 0 else 0), weight, 0
+    while r < rounds:
+        start = copy.deepcopy(policy.state_dict()), copy.deepcopy(optim.state_dict())
+        steps = n // rounds + (1 if r < n % rounds else 0)
+        for _ in range(steps):
+            loss = learner.loss.greedy_actor_loss(policy, setup.buffer.sample(), cost_weight)
             optim.zero_grad()
             loss.backward()
             optim.step()
-            done += 1
+        done, applied = done + steps, applied + steps
         success, mean_loss = check()
         if success < success_before:
-            break
+            if retries == 0:
+                break
+            # SSAC: undo the round and take it again with its cost critic weighing four times as much
+            retries, cost_weight, applied = retries - 1, 4.0 * cost_weight, applied - steps
+            policy.load_state_dict(start[0])
+            optim.load_state_dict(start[1])
+            continue
         if mean_loss < best_loss:
-            kept, best_loss, best_state = done, mean_loss, copy.deepcopy(policy.state_dict())
+            kept, best_loss, best_state = applied, mean_loss, copy.deepcopy(policy.state_dict())
+        r += 1
     policy.load_state_dict(best_state)
     for p, flag in zip(params, grad_before):
         p.requires_grad_(flag)
@@ -627,6 +639,7 @@ def greedy_improvement(cfg: DictConfig, setup: Setup) -> dict:
         "updates": done,
         "updates_kept": kept,
         "cost_weight": weight,
+        "cost_weight_final": cost_weight,
         "objective_before": objective_before,
         "objective_after": objective_after,
         "validation_snapshots": int(validation.batch_size[0]),
