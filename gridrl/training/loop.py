@@ -71,6 +71,7 @@ def eval_dataset(cfg: DictConfig, grid, problem: ControlProblem | None = None):
     and cached (regenerated when the cached one was made by another dataset version, grid layout or
     settings). With ``problem``, a split made for another grid layout is refused."""
     fingerprint = grid_fingerprint(problem) if problem is not None else None
+    config = None
     if cfg.dataset.path:
         out = Path(cfg.dataset.path)
     else:
@@ -85,14 +86,20 @@ def eval_dataset(cfg: DictConfig, grid, problem: ControlProblem | None = None):
             n_workers=int(cfg.dataset.n_workers),
             freq_tolerance_hz=float(cfg.env.freq_tolerance_hz),
         )
-        if not _cache_is_current(out, config, fingerprint):
-            make_dataset(grid, config, out_dir=out, progress=False, restart=True)
-    _, test, meta = load_dataset(out)
+    _, test, meta = cached_split(grid, out, config, fingerprint)
     if fingerprint is not None and meta.get("fingerprint") != fingerprint:
         raise CheckpointMismatchError(
             f"dataset {out}: made for fingerprint {meta.get('fingerprint')}, grid {grid.name} has {fingerprint}"
         )
     return test, meta
+
+
+def cached_split(grid, out: Path, config: DatasetConfig | None, fingerprint: str | None):
+    """``load_dataset(out)``, made first with ``config`` (None: a saved dataset, used as it is) where the
+    cached one is missing or was made by another dataset version, grid layout or settings."""
+    if config is not None and not _cache_is_current(out, config, fingerprint):
+        make_dataset(grid, config, out_dir=out, progress=False, restart=True)
+    return load_dataset(out)
 
 
 def _cache_is_current(out: Path, config: DatasetConfig, fingerprint: str | None) -> bool:
@@ -566,10 +573,7 @@ def validation_split(cfg: DictConfig, setup: Setup) -> TensorDict:
         n_workers=1,
         freq_tolerance_hz=float(cfg.env.freq_tolerance_hz),
     )
-    fingerprint = grid_fingerprint(setup.problem)
-    if not _cache_is_current(out, config, fingerprint):
-        make_dataset(setup.grid, config, out_dir=out, progress=False, restart=True)
-    return load_dataset(out)[1]
+    return cached_split(setup.grid, out, config, grid_fingerprint(setup.problem))[1]
 
 
 def greedy_improvement(cfg: DictConfig, setup: Setup) -> dict:
