@@ -44,11 +44,6 @@ TRAIN_CONFIGS = [  # override, what the message must say
 ]
 
 
-def test_greedy_improvement_with_a_projection_is_refused(tmp_path):
-    with pytest.raises(ConfigError, match=r"algo.greedy_updates=10: the replay buffer holds projected observations"):
-        validate_config(train_cfg(tmp_path, "algo.greedy_updates=10", "algo.observation_projection=16"))
-
-
 @pytest.mark.parametrize("override, message", TRAIN_CONFIGS, ids=[o for o, _ in TRAIN_CONFIGS])
 def test_bad_train_config_is_refused_naming_the_key(tmp_path, override, message):
     with pytest.raises(ConfigError, match=message) as err:

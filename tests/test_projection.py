@@ -47,6 +47,35 @@ def test_training_on_projected_observations_deploys_on_full_ones(tmp_path):
     assert torch.allclose(projected, ((obs - fitted["obs_mean"]) / fitted["obs_std"]) @ fitted["basis"])
     assert action.shape == (8, meta["n_actions"]) and bool(torch.isfinite(action).all())
 
+    # the greedy step trains the layers after the projection on the buffer's projected observations
+    before = torch.load(run / "policy.pt", weights_only=True)["actor"]
+    greedy = ("algo.greedy_updates=40", "algo.greedy_lr=3e-4", "algo.greedy_checks=2", "algo.greedy_validation=100")
+    again = train(train_cfg(tmp_path, "algo.observation_projection=24", *greedy), run)
+    assert again["greedy"]["updates"] >= 40 and again["train_frames"] == result["train_frames"]
+    after = torch.load(run / "policy.pt", weights_only=True)["actor"]
+    changed = [k for k in before if not torch.equal(before[k], after[k])]
+    assert again["greedy"]["updates_kept"] > 0 and changed  # this seed's rounds validate
+    assert not any("projection" in k for k in changed)  # the projection stays frozen
+
+
+def test_after_projection_is_the_same_policy_on_projected_observations():
+    from tensordict import TensorDict
+
+    from gridrl.training.builders import after_projection, make_actor
+
+    torch.manual_seed(0)
+    actor = make_actor(30, 4, [16], projection=6)
+    inner = after_projection(actor)
+    obs = torch.randn(5, 30)
+    projected = actor.module[0].module[0](obs)
+    with torch.no_grad():
+        full = actor(TensorDict({"observation": obs}, [5]))["loc"]
+        part = inner(TensorDict({"observation": projected}, [5]))["loc"]
+    torch.testing.assert_close(full, part)
+    assert {id(p) for p in inner.parameters()} <= {id(p) for p in actor.parameters()}  # shared, not copied
+    with pytest.raises(ValueError, match="does not start with an ObservationProjection"):
+        after_projection(inner)
+
 
 def test_ensemble_computes_a_shared_projection_once(problem):
     from gridrl.deploy import EnsembleDecider, deterministic_policy

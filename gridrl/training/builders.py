@@ -112,6 +112,15 @@ def _tanh_gaussian(net: nn.Module) -> ProbabilisticActor:
     )
 
 
+def after_projection(actor: ProbabilisticActor) -> ProbabilisticActor:
+    """The same policy on projected observations: the layers of ``actor`` after its ``ObservationProjection``,
+    sharing their parameters (training it trains ``actor``)."""
+    layers = list(actor.module[0].module)
+    if not isinstance(layers[0], ObservationProjection):
+        raise ValueError("after_projection: the actor does not start with an ObservationProjection")
+    return _tanh_gaussian(nn.Sequential(*layers[1:]))
+
+
 def make_actor(
     obs_size: int, n_actions: int, hidden: list[int], activation: str = "relu", projection: int = 0
 ) -> ProbabilisticActor:

@@ -123,11 +123,6 @@ def validate_config(cfg: DictConfig) -> None:
     check_integer(cfg, "algo.greedy_retries", low=0)
     check_integer(cfg, "algo.greedy_validation", low=1)
     check_number(cfg, "algo.greedy_cost_weight", low=0)
-    if cfg.algo.greedy_updates and (OmegaConf.select(cfg, "algo.observation_projection") or 0) > 0:
-        raise ConfigError(
-            f"config algo.greedy_updates={cfg.algo.greedy_updates}: the replay buffer holds projected "
-            "observations, the evaluated policy reads full ones (set algo.observation_projection=0 or greedy_updates=0)"
-        )
     check_number(cfg, "algo.gamma", low=0, high=1, open_low=True)
     check_number(cfg, "algo.tau", low=0, high=1, open_low=True)
     check_number(cfg, "algo.policy_average_decay", low=0, high=1, open_high=True)

@@ -27,6 +27,7 @@ from gridrl.training.builders import (
     TRANSITION_KEYS,
     PolicyAverage,
     WorkerEnvFactory,
+    after_projection,
     make_collector,
     make_loss,
     make_replay_buffer,
@@ -593,6 +594,8 @@ def greedy_improvement(cfg: DictConfig, setup: Setup) -> dict:
         )
     weight = float(cfg.algo.greedy_cost_weight) if cfg.algo.safe else 0.0
     policy, validation = learner.policy, validation_split(cfg, setup)
+    # the replay buffer holds projected observations where there is a projection: train the layers after it
+    actor = after_projection(policy) if learner.projection is not None else policy
 
     def check() -> tuple[float, float]:
         result = evaluate_policy(policy, setup.grid, setup.problem, validation, cfg.env)
@@ -605,7 +608,7 @@ def greedy_improvement(cfg: DictConfig, setup: Setup) -> dict:
     optim = torch.optim.Adam(params, lr=float(cfg.algo.greedy_lr))
     probe = setup.buffer.sample()
     with torch.no_grad():
-        objective_before = -float(learner.loss.greedy_actor_loss(policy, probe, weight))
+        objective_before = -float(learner.loss.greedy_actor_loss(actor, probe, weight))
     success_before, loss_before = check()
     kept, best_loss, best_state, done, applied = 0, loss_before, copy.deepcopy(policy.state_dict()), 0, 0
     retries, cost_weight, r = (int(cfg.algo.greedy_retries) if weight > 0 else 0), weight, 0
@@ -613,7 +616,7 @@ def greedy_improvement(cfg: DictConfig, setup: Setup) -> dict:
         start = copy.deepcopy(policy.state_dict()), copy.deepcopy(optim.state_dict())
         steps = n // rounds + (1 if r < n % rounds else 0)
         for _ in range(steps):
-            loss = learner.loss.greedy_actor_loss(policy, setup.buffer.sample(), cost_weight)
+            loss = learner.loss.greedy_actor_loss(actor, setup.buffer.sample(), cost_weight)
             optim.zero_grad()
             loss.backward()
             optim.step()
@@ -634,7 +637,7 @@ def greedy_improvement(cfg: DictConfig, setup: Setup) -> dict:
     for p, flag in zip(params, grad_before):
         p.requires_grad_(flag)
     with torch.no_grad():
-        objective_after = -float(learner.loss.greedy_actor_loss(policy, probe, weight))
+        objective_after = -float(learner.loss.greedy_actor_loss(actor, probe, weight))
     print(
         f"greedy improvement: {kept} of {done} updates kept, objective {objective_before:.4f} -> "
         f"{objective_after:.4f}, validation losses {loss_before:.2f} -> {best_loss:.2f} MW"
