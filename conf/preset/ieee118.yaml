@@ -9,7 +9,7 @@
 # test snapshots 0.336 -> 0.701 (SSAC), 0.489 -> 0.734 (SAC), every snapshot solved; the five seeds at 28,672
 # steps 0.62-0.75 (SSAC) and 0.70-0.77 (SAC) (docs/results/ieee118).
 # After the last collection 1000 deterministic actor updates on the final critics, in 4 validated rounds
-# (algo.greedy_updates, gridrl.training.loop.greedy_improvement; about 40 s): see the README.
+# (algo.greedy_updates, gridrl.training.loop.greedy_improvement; 40-90 s): see the README.
 network_hidden: [256, 256]
 algo:
   critic_features: dc
