@@ -534,7 +534,7 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
             bar.set_postfix(success=f"{row['eval_success_rate']:.3f}", lam=f"{row['lagrange']:.3f}")
             checkpoint(run_dir, setup, progress, collector)
             setup.problem.engine.reset_solvers()  # what follows depends on the checkpoint only, resumed or not
-            if float(cfg.time_budget_s) > 0 and row["seconds"] > float(cfg.time_budget_s):
+            if progress.complete(cfg):
                 break
     bar.close()
     if int(cfg.algo.get("greedy_updates") or 0) > 0 and progress.greedy is None:
