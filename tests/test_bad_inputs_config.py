@@ -30,6 +30,14 @@ TRAIN_CONFIGS = [  # override, what the message must say
     ("algo.greedy_updates=-1", r"algo.greedy_updates=-1: must be an integer >= 0"),
     ("algo.greedy_lr=0", r"algo.greedy_lr=0: must be a finite number > 0"),
     ("algo.greedy_cost_weight=-1", r"algo.greedy_cost_weight=-1: must be a finite number >= 0"),
+    ("algo.safe_exploration=shield", r"algo.safe_exploration='shield': must be one of \['none', 'dc'\]"),
+    ("algo.screen_candidates=0", r"algo.screen_candidates=0: must be an integer >= 1"),
+    ("algo.screen_margin=1.2", r"algo.screen_margin=1.2: must be a finite number > 0 and <= 1"),
+    ("algo.screen_teach_loading=0.9", r"algo.screen_teach_loading=0.9: must be a finite number >= 1 or null"),
+    (
+        "algo.safe_exploration=dc env.max_steps=3",
+        r"algo.screen_teach_loading=1.03: the rejected draws' transitions need one-step episodes \(env.max_steps=3\)",
+    ),
     ("algo.lagrange_lr=x", r"algo.lagrange_lr='x': must be a finite number > 0 or null"),
     ("algo.cost_limit=-1", r"algo.cost_limit=-1: must be a finite number >= 0"),
     ("algo.policy_average_decay=1.0", r"algo.policy_average_decay=1.0: must be a finite number >= 0 and < 1"),
@@ -47,7 +55,7 @@ TRAIN_CONFIGS = [  # override, what the message must say
 @pytest.mark.parametrize("override, message", TRAIN_CONFIGS, ids=[o for o, _ in TRAIN_CONFIGS])
 def test_bad_train_config_is_refused_naming_the_key(tmp_path, override, message):
     with pytest.raises(ConfigError, match=message) as err:
-        validate_config(train_cfg(tmp_path, override))
+        validate_config(train_cfg(tmp_path, *override.split()))
     assert "\n" not in str(err.value)
 
 

@@ -8,6 +8,13 @@ observation_projection: 0    # > 0: principal components of the standardised res
                              #   (a frozen first layer of the deployed actor; conf/preset/activsg2000.yaml)
 critic_features: none        # dc: both critics also get the action's DC-predicted monitored loadings and loss
                              #   change (gridrl.envs.features; beyond the paper; the actor is unchanged)
+safe_exploration: dc       # dc: every training action is the first of screen_candidates draws with the fewest
+                           #   monitored elements DC-predicted above screen_margin x their limit, the random
+                           #   warm-up's too (beyond the paper; gridrl.training.exploration)
+screen_candidates: 64
+screen_margin: 0.93
+screen_teach_loading: 1.03 # each row's first draw predicted to load an element this much is stored unexecuted,
+                           #   with the DC-predicted overflow's reward and cost (null: off)
 policy_average_decay: 0.998  # evaluate and save a Polyak average of the actor (0: the live actor)
 value_network: false      # true: SAC v1 with a state-value network (paper eqs. 8-11)
 gamma: 0.99

@@ -121,16 +121,23 @@ class ActionConsequences(nn.Module):
             after = after + torch.sign(rest) * fraction * headroom
         return gen_p, after
 
-    def forward(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+    def loading_frac(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """(B, n_monitored) DC-predicted loading (flow / limit) of every monitored element after the action."""
+        gen_p, after = self.setpoints_mw(observation, action)
+        return self._loading_frac(observation, after - gen_p)
+
+    def _loading_frac(self, observation: torch.Tensor, move_mw: torch.Tensor) -> torch.Tensor:
         s = self.slices
+        flow = observation[..., s["monitored_loading_frac"]] * self.limit_mw
+        tie_p = observation[..., s["branch_p_from_pu"]][..., self.tie_branch] * self.base_mva
+        shift = move_mw @ self.mon_ptdf.T
+        tie_flow = (tie_p + shift).abs() + flow - tie_p.abs()
+        return torch.where(self.is_tie, tie_flow, flow + shift) / self.limit_mw
+
+    def forward(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         gen_p, after = self.setpoints_mw(observation, action)
         move = after - gen_p
-        flow = observation[..., s["monitored_loading_frac"]] * self.limit_mw
-        branch_p = observation[..., s["branch_p_from_pu"]] * self.base_mva
-        tie_p = branch_p[..., self.tie_branch]
-        shift = move @ self.mon_ptdf.T
-        tie_flow = (tie_p + shift).abs() + flow - tie_p.abs()
-        predicted = torch.where(self.is_tie, tie_flow, flow + shift)
+        branch_p = observation[..., self.slices["branch_p_from_pu"]] * self.base_mva
         branch_shift = move @ self.branch_ptdf.T
         loss_change_mw = (self.branch_r_pu * branch_shift * (2.0 * branch_p + branch_shift)).sum(-1) / self.base_mva
-        return torch.cat([predicted / self.limit_mw - 1.0, loss_change_mw.unsqueeze(-1) / 100.0], dim=-1)
+        return torch.cat([self._loading_frac(observation, move) - 1.0, loss_change_mw.unsqueeze(-1) / 100.0], dim=-1)

@@ -16,6 +16,7 @@ from gridrl.grid import Grid, build_grid
 from gridrl.grid.overlay import bundled_overlay
 from gridrl.objectives.sac_lagrangian import COST_ESTIMATES, LAGRANGE_UPDATERS
 from gridrl.training.builders import ACTIVATIONS, COLLECTOR_BACKENDS
+from gridrl.training.exploration import SAFE_EXPLORATION
 
 
 class ConfigError(InputError):
@@ -98,6 +99,16 @@ def validate_config(cfg: DictConfig) -> None:
                 f"config algo.critic_features={cfg.algo.critic_features!r}: reads raw observations, but "
                 f"algo.observation_projection={cfg.algo.observation_projection} stores projected ones "
                 "(set one of them off)"
+            )
+    if OmegaConf.select(cfg, "algo.safe_exploration") is not None:
+        check_choice(cfg, "algo.safe_exploration", SAFE_EXPLORATION)
+        check_integer(cfg, "algo.screen_candidates", low=1)
+        check_number(cfg, "algo.screen_margin", low=0, high=1, open_low=True)
+        check_number(cfg, "algo.screen_teach_loading", low=1, optional=True)
+        if cfg.algo.safe_exploration == "dc" and cfg.algo.screen_teach_loading is not None and cfg.env.max_steps > 1:
+            raise ConfigError(
+                f"config algo.screen_teach_loading={cfg.algo.screen_teach_loading}: the rejected draws' transitions "
+                f"need one-step episodes (env.max_steps={cfg.env.max_steps}); set it to null"
             )
     if cfg.buffer.size < cfg.optim.batch_size:
         raise ConfigError(

@@ -46,6 +46,7 @@ from gridrl.training.checkpoint import (
 )
 from gridrl.training.config import ConfigError, annealed_lr, check_reward_offset, grid_from_cfg, validate_config
 from gridrl.training.evaluation import decision_time_ms, evaluate_policy, hardware
+from gridrl.training.exploration import ScreenedExploration
 from gridrl.training.imitation import labelled_rows, oracle_demonstrations, pretrain_actor
 from gridrl.training.projection import ObservationProjection, fit_projection
 
@@ -252,6 +253,7 @@ class Progress:
     history: list = field(default_factory=list)
     train_cost: float = 0.0
     dropped: int = 0
+    rejected: int = 0  # transitions of draws the DC screen rejected, stored unexecuted (algo.screen_teach_loading)
     bc: dict | None = None  # the behaviour-cloning warm start's figures (``bc.dataset``), None without one
     greedy: dict | None = None  # the final greedy improvement's figures (``algo.greedy_updates``), once done
 
@@ -266,6 +268,14 @@ class Progress:
         when given); returns the batch's env steps."""
         batch = batch.reshape(-1)
         transitions = batch.select(*TRANSITION_KEYS)
+        if "rejected" in batch.keys():  # the screen's rejected draws: transitions never executed
+            rejected = batch["rejected"].reshape(-1)
+            taught = transitions[rejected].clone()
+            taught.set("action", batch["rejected_action"][rejected])
+            taught.set(("next", "reward"), batch["rejected_reward"][rejected])
+            taught.set(("next", "cost"), batch["rejected_cost"][rejected])
+            transitions = torch.cat([transitions, taught])
+            self.rejected += int(rejected.sum())
         if projection is not None:
             with torch.no_grad():
                 for key in ("observation", ("next", "observation")):
@@ -493,12 +503,17 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
     total = int(cfg.collector.total_frames)
     # random actions would only add overflows to a cloned policy's first experience
     warmup_frames = 0 if setup.bc_data is not None else int(cfg.collector.init_random_frames)
+    random_frames = max(warmup_frames - progress.frames, 0)
+    policy = learner.actor
+    if cfg.algo.get("safe_exploration", "none") == "dc":  # the screen draws the warm-up's random actions too
+        policy = exploration_policy(cfg, setup, random_frames)
+        random_frames = 0
     collector = make_collector(
         setup.env_fn,
-        learner.actor,
+        policy,
         cfg.collector,
         total_frames=max(total - progress.frames, 0),
-        init_random_frames=max(warmup_frames - progress.frames, 0),
+        init_random_frames=random_frames,
         snapshot_state=resume.get("env") if resume else None,
         worker_env=partial(WorkerEnvFactory, setup.grid, cfg.env, setup.env_fn.keywords.get("dataset")),
         seed=int(cfg.seed),
@@ -543,6 +558,22 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
     collector.shutdown()
     log.close()
     return finish(cfg, run_dir, setup, progress, start)
+
+
+def exploration_policy(cfg: DictConfig, setup: Setup, random_frames: int) -> ScreenedExploration:
+    """``algo.safe_exploration=dc``: the live actor behind the DC screen; each collector worker draws its share
+    of the ``random_frames`` warm-up rows uniformly."""
+    workers = 1 if cfg.collector.get("backend", "single") == "single" else int(cfg.collector.num_workers)
+    return ScreenedExploration(
+        setup.learner.actor,
+        ActionConsequences(setup.problem, cfg.env.action_mode),
+        setup.meta["n_actions"],
+        candidates=int(cfg.algo.screen_candidates),
+        margin=float(cfg.algo.screen_margin),
+        random_rows=-(-random_frames // workers),
+        teach_loading=cfg.algo.screen_teach_loading,
+        e3=float(cfg.env.reward.e3),
+    )
 
 
 def checkpoint(run_dir: Path, setup: Setup, progress: Progress, collector) -> None:
@@ -676,6 +707,7 @@ def finish(cfg, run_dir: Path, setup: Setup, progress: Progress, start: float) -
         train_cost_cumulative=progress.train_cost,
         train_frames=progress.frames,
         dropped_nonfinite_transitions=progress.dropped,
+        rejected_transitions=progress.rejected,
         peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,  # Linux reports KiB
         bc=progress.bc,
         greedy=progress.greedy,
