@@ -2,7 +2,6 @@
 
 import numpy as np
 import torch
-from tensordict import TensorDict
 
 from gridrl.envs.features import ActionConsequences
 from gridrl.envs.frequency_env import FrequencyControlEnv
@@ -74,6 +73,23 @@ def test_rejected_draws_carry_the_dc_predicted_overflow_reward_and_cost(grid, pr
     assert torch.allclose(td["rejected_reward"][rejected].squeeze(-1), -over_mw.pow(2).sum(-1) / 1.0e4)
     assert torch.equal(td["rejected_cost"][rejected].squeeze(-1), (loading > 1.0).sum(-1).float())
     assert (td["rejected_cost"][rejected] >= 1).all()
+
+
+def test_the_rejected_draws_overflow_in_the_ac_power_flow_as_predicted(grid, problem):
+    """What the critics are taught without executing it is what the AC power flow would have found."""
+    n = 256
+    torch.manual_seed(3)
+    screen = ScreenedExploration(
+        None, ActionConsequences(problem), grid.n_plant, candidates=64, random_rows=n, teach_loading=1.03
+    )
+    env = FrequencyControlEnv(grid, batch_size=(n,), seed=9, problem=problem, action_mode="benchmark_residual")
+    td = screen(env.reset())
+    rejected = td["rejected"].squeeze(-1)
+    td["action"] = td["rejected_action"]
+    count = env.step(td)["next", "overflow_count"].squeeze(-1).float()[rejected]
+    assert rejected.float().mean() > 0.5
+    assert (count > 0).float().mean() >= 0.95
+    assert (count == td["rejected_cost"].squeeze(-1)[rejected]).float().mean() >= 0.9
 
 
 def test_a_screened_run_meets_fewer_overflows_and_stores_what_it_rejected(tmp_path):

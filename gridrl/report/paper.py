@@ -314,7 +314,8 @@ def make_report(
         result_path = run / "result.json"
         trained = json.loads(result_path.read_text()) if result_path.is_file() else {}
         label = f"{meta['algo']} seed {meta['seed']}"
-        env_cfg = OmegaConf.create(state["config"]).env  # the run's own action mode and reward
+        run_cfg = OmegaConf.create(state["config"])
+        env_cfg = run_cfg.env  # the run's own action mode and reward
         if half:
             meta16 = {**state["meta"], "weights_dtype": "float16"}
             state = {**state, "actor": half_weights(state["actor"]), "meta": meta16}
@@ -350,6 +351,8 @@ def make_report(
                 "train_seconds": trained.get("train_seconds"),
                 "peak_rss_mb": trained.get("peak_rss_mb"),
                 "greedy": trained.get("greedy"),  # the final greedy improvement's figures (algo.greedy_updates)
+                "safe_exploration": OmegaConf.select(run_cfg, "algo.safe_exploration") or "none",
+                "rejected_transitions": trained.get("rejected_transitions", 0),  # stored unexecuted (the DC screen)
                 "train_command": _train_command(run),
                 **({"float16_vs_float32": half_check} if half else {}),
             }
@@ -576,12 +579,14 @@ def _markdown(report: dict, counts: dict) -> str:
         lines += [
             "## Training",
             "",
-            "| Agent | env steps | seconds | peak memory (MB) | overflows met while training (cumulative cost) |",
-            "|---|---|---|---|---|",
+            "| Agent | exploration | env steps | seconds | peak memory (MB) | overflows met while training "
+            "(cumulative cost) | rejected draws stored unexecuted |",
+            "|---|---|---|---|---|---|---|",
         ]
         lines += [
-            f"| {a['label']} | {a['train_frames']} | {a['train_seconds']:.0f} | "
-            f"{_fmt(a.get('peak_rss_mb'), digits=0)} | {a['train_cost_cumulative']:.0f} |"
+            f"| {a['label']} | {a.get('safe_exploration', 'none')} | {a['train_frames']} | {a['train_seconds']:.0f} | "
+            f"{_fmt(a.get('peak_rss_mb'), digits=0)} | {a['train_cost_cumulative']:.0f} | "
+            f"{a.get('rejected_transitions', 0)} |"
             for a in train
         ]
         by_algo: dict[str, list[float]] = {}

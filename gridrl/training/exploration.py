@@ -11,10 +11,12 @@ Evaluation and the saved policy are the actor alone: the screen only changes whi
 Executed actions alone would leave the critics blind to the cliff of eq. 22 (an overflow loses E1): screened
 runs of ieee118 fell from 99 % to 56 % evaluation success by 6.5k steps, the actor's mean drifting where no
 experience said it overflows. With ``teach_loading`` set, every row also hands back one draw it rejected whose
-DC-predicted loading reaches that value somewhere (1.03: where the DC model's verdict agrees with the AC power
-flow's), with the reward and cost eq. 22 and eq. 13 give an overflow (-D_overflow / E3, D_p taken as 0; the
-number of elements above their limit), all DC-predicted: ``Progress.collect`` stores it as a transition that
-was never executed. One-step episodes only (its next state is unknown).
+DC-predicted loading reaches that value somewhere, with the reward and cost eq. 22 and eq. 13 give an overflow
+(-D_overflow / E3, D_p taken as 0; the number of elements above their limit), all DC-predicted:
+``Progress.collect`` stores it as a transition that was never executed. One-step episodes only (its next state
+is unknown). On 512 warm-up rows of ieee39 / ieee118 (64 uniform draws each, 1.03) the AC power flow overflows on
+100 / 99.4 % of the rejected draws, with the same number of elements on 98 / 97 %, and pays them -4.29 / -6.80
+on average against the DC-predicted -4.06 / -6.63 (the difference is D_p, the change in losses).
 """
 
 from __future__ import annotations
