@@ -58,6 +58,25 @@ def test_after_the_warm_up_the_first_of_the_actor_draws_with_the_fewest_predicte
     assert screen.rows == 64 and screen.rows_unsafe == int((count.min(0).values > 0).sum())
 
 
+def test_uniform_draws_behind_the_actor_s_cover_rows_where_it_has_no_safe_draw(grid, problem):
+    """A narrow actor at the zero action (the benchmark, which overflows on most ieee39 snapshots): alone the
+    screen finds no predicted-safe draw on most rows; 64 uniform draws behind it find one on nearly all."""
+    env = FrequencyControlEnv(grid, batch_size=(64,), seed=5, problem=problem, action_mode="benchmark_residual")
+    td = env.reset()
+    actor = make_actor(td["observation"].shape[-1], grid.n_plant, [16])
+    last = actor.module[0].module[0].mlp[-1]
+    with torch.no_grad():  # loc 0, scale at its floor
+        last.weight.zero_()
+        last.bias.copy_(torch.cat([torch.zeros(grid.n_plant), torch.full((grid.n_plant,), -20.0)]))
+    unsafe = {}
+    for uniform in (0, 64):
+        torch.manual_seed(0)
+        screen = ScreenedExploration(actor, ActionConsequences(problem), grid.n_plant, candidates=8, uniform=uniform)
+        screen(td.clone())
+        unsafe[uniform] = screen.rows_unsafe
+    assert unsafe[0] > 32 and unsafe[64] < 0.25 * unsafe[0]
+
+
 def test_rejected_draws_carry_the_dc_predicted_overflow_reward_and_cost(grid, problem):
     n = 128
     torch.manual_seed(2)

@@ -13,6 +13,8 @@ safe_exploration: dc       # dc: every training action is the first of screen_ca
                            #   warm-up's too (beyond the paper; gridrl.training.exploration)
 screen_candidates: 64
 screen_margin: 0.93
+screen_uniform: 0          # after the warm-up, this many uniform draws behind the actor's, taken where none of
+                           #   the actor's is predicted safe (conf/preset/activsg2000.yaml)
 screen_teach_loading: 1.03 # each row's first draw predicted to load an element this much is stored unexecuted,
                            #   with the DC-predicted overflow's reward and cost (null: off)
 policy_average_decay: 0.998  # evaluate and save a Polyak average of the actor (0: the live actor)

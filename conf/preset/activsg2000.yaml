@@ -10,9 +10,13 @@
 # nominal C_sys / E2; gridrl.envs.transforms.safe_reward_floor). alpha is lowered with the action count
 # (544 plants): the entropy bonus sums over the action's dimensions.
 network_hidden: [256, 256]
+# The DC screen (SSAC) puts 64 uniform draws behind the actor's: without them the first 512 policy steps met
+# 238-440 overflows in three runs (every draw of the actor predicted to overflow), with them none (README,
+# "Learning safely").
 algo:
   observation_projection: 512
   alpha: 3.0e-4
+  screen_uniform: 64
 env:
   batch_size: 64
   reward:

@@ -103,6 +103,7 @@ def validate_config(cfg: DictConfig) -> None:
     if OmegaConf.select(cfg, "algo.safe_exploration") is not None:
         check_choice(cfg, "algo.safe_exploration", SAFE_EXPLORATION)
         check_integer(cfg, "algo.screen_candidates", low=1)
+        check_integer(cfg, "algo.screen_uniform", low=0)
         check_number(cfg, "algo.screen_margin", low=0, high=1, open_low=True)
         check_number(cfg, "algo.screen_teach_loading", low=1, optional=True)
         if cfg.algo.safe_exploration == "dc" and cfg.algo.screen_teach_loading is not None and cfg.env.max_steps > 1:

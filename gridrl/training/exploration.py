@@ -36,8 +36,10 @@ class ScreenedExploration(TensorDictModuleBase):
     """A collector policy: ``observation`` (B, obs_size) raw -> ``action`` (B, n_actions) in [-1, 1].
 
     random_rows: rows still to be drawn uniformly (the collector's random warm-up, which this replaces:
-    give the collector ``init_random_frames=0``). ``rows`` / ``rows_unsafe`` count the rows screened and
-    those where no candidate was predicted within the margin (the fewest-overflow one is executed).
+    give the collector ``init_random_frames=0``). uniform: after the warm-up, this many uniform draws follow
+    the actor's ``candidates`` (0: none), for rows where the actor's distribution has no draw predicted safe.
+    ``rows`` / ``rows_unsafe`` count the rows screened and those where no candidate was predicted within the
+    margin (the fewest-overflow one is executed).
     teach_loading (None: off) and e3 (MW^2 per unit of reward, eq. 22): the rejected draw written under
     ``rejected_action`` (B, n_actions) with ``rejected`` (B, 1) bool, ``rejected_reward`` and
     ``rejected_cost`` (B, 1).
@@ -51,6 +53,7 @@ class ScreenedExploration(TensorDictModuleBase):
         candidates: int = 64,
         margin: float = 0.93,
         random_rows: int = 0,
+        uniform: int = 0,
         teach_loading: float | None = None,
         e3: float = 1.0e4,
     ):
@@ -63,7 +66,7 @@ class ScreenedExploration(TensorDictModuleBase):
         if teach_loading is not None:
             self.out_keys += ["rejected_action", "rejected", "rejected_reward", "rejected_cost"]
         self.n_actions, self.candidates, self.margin = int(n_actions), int(candidates), float(margin)
-        self.random_rows = int(random_rows)
+        self.random_rows, self.uniform = int(random_rows), int(uniform)
         self.rows = self.rows_unsafe = 0
 
     @torch.no_grad()
@@ -77,7 +80,9 @@ class ScreenedExploration(TensorDictModuleBase):
         else:
             dist = self.actor.get_dist(tensordict.reshape(-1).select("observation"))
             draws = dist.sample((k,))  # (k, b, n_actions): one actor pass, k draws of its distribution
-        loading = self.consequences.loading_frac(obs.expand(k, b, -1), draws)  # (k, b, n_monitored)
+            if self.uniform:  # behind the actor's: taken only where none of the actor's is the fewest
+                draws = torch.cat([draws, torch.rand(self.uniform, b, self.n_actions) * 2.0 - 1.0])
+        loading = self.consequences.loading_frac(obs.expand(draws.shape[0], b, -1), draws)  # (draws, b, n_monitored)
         predicted = (loading > self.margin).sum(-1)
         pick = predicted.argmin(0)  # the first of the fewest
         self.rows += b
