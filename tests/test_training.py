@@ -60,7 +60,14 @@ def test_greedy_improvement_kept_when_validated_undone_when_not_and_never_repeat
     def policy_weights(run):
         return torch.load(run / "policy.pt", weights_only=True)["actor"]
 
-    small = ("seed=3", "collector.total_frames=1024", "algo.greedy_validation=100", "algo.greedy_checks=2")
+    # the paper's exploration: the run these rounds were laid out on (the greedy step does not depend on it)
+    small = (
+        "seed=3",
+        "collector.total_frames=1024",
+        "algo.greedy_validation=100",
+        "algo.greedy_checks=2",
+        "algo.safe_exploration=none",
+    )
     run = tmp_path / "run"
     trained = train(_cfg(tmp_path, *small), run)
     assert trained["greedy"] is None

@@ -93,7 +93,7 @@ class ActionConsequences(nn.Module):
             "tie_branch": np.where(tie, problem.tie_branch, 0),
         }
         for name, value in buffers.items():
-            value = np.asarray(value)
+            value = np.ascontiguousarray(value)  # Ray's weight sync sends contiguous tensors only
             dtype = torch.long if value.dtype.kind in "iu" else torch.bool if value.dtype == bool else torch.float32
             self.register_buffer(name, torch.as_tensor(value, dtype=dtype), persistent=False)
 
