@@ -69,19 +69,23 @@ class ScreenedExploration(TensorDictModuleBase):
         self.random_rows, self.uniform = int(random_rows), int(uniform)
         self.rows = self.rows_unsafe = 0
 
+    def _uniform(self, draws: int, rows: int) -> torch.Tensor:
+        """(draws, rows, n_actions) uniform in [-1, 1]."""
+        return torch.rand(draws, rows, self.n_actions) * 2.0 - 1.0
+
     @torch.no_grad()
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         observation = tensordict.get("observation")
         lead, obs = observation.shape[:-1], observation.reshape(-1, observation.shape[-1])
         b, k = obs.shape[0], self.candidates
         if self.random_rows > 0:
-            draws = torch.rand(k, b, self.n_actions) * 2.0 - 1.0
+            draws = self._uniform(k, b)
             self.random_rows -= b
         else:
             dist = self.actor.get_dist(tensordict.reshape(-1).select("observation"))
             draws = dist.sample((k,))  # (k, b, n_actions): one actor pass, k draws of its distribution
             if self.uniform:  # behind the actor's: taken only where none of the actor's is the fewest
-                draws = torch.cat([draws, torch.rand(self.uniform, b, self.n_actions) * 2.0 - 1.0])
+                draws = torch.cat([draws, self._uniform(self.uniform, b)])
         loading = self.consequences.loading_frac(obs.expand(draws.shape[0], b, -1), draws)  # (draws, b, n_monitored)
         predicted = (loading > self.margin).sum(-1)
         pick = predicted.argmin(0)  # the first of the fewest

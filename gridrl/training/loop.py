@@ -571,7 +571,7 @@ def exploration_policy(cfg: DictConfig, setup: Setup, random_frames: int) -> Scr
         candidates=int(cfg.algo.screen_candidates),
         margin=float(cfg.algo.screen_margin),
         random_rows=-(-random_frames // workers),
-        uniform=int(cfg.algo.get("screen_uniform") or 0),
+        uniform=int(cfg.algo.screen_uniform),
         teach_loading=cfg.algo.screen_teach_loading,
         e3=float(cfg.env.reward.e3),
     )
