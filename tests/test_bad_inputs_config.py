@@ -30,6 +30,13 @@ TRAIN_CONFIGS = [  # override, what the message must say
     ("algo.greedy_updates=-1", r"algo.greedy_updates=-1: must be an integer >= 0"),
     ("algo.greedy_lr=0", r"algo.greedy_lr=0: must be a finite number > 0"),
     ("algo.greedy_cost_weight=-1", r"algo.greedy_cost_weight=-1: must be a finite number >= 0"),
+    ("algo.greedy_objective=exact", r"algo.greedy_objective='exact': must be one of \['critics', 'dc', 'critics_dc'\]"),
+    ("algo.greedy_dc_margin=0", r"algo.greedy_dc_margin=0: must be a finite number > 0"),
+    ("algo.greedy_dc_penalty=-1", r"algo.greedy_dc_penalty=-1: must be a finite number >= 0"),
+    (
+        "algo.greedy_objective=dc algo.observation_projection=16",
+        r"algo.greedy_objective='dc': the DC model reads raw observations, but algo.observation_projection=16",
+    ),
     ("algo.safe_exploration=shield", r"algo.safe_exploration='shield': must be one of \['none', 'dc'\]"),
     ("algo.screen_candidates=0", r"algo.screen_candidates=0: must be an integer >= 1"),
     ("algo.screen_margin=1.2", r"algo.screen_margin=1.2: must be a finite number > 0 and <= 1"),

@@ -5,7 +5,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from gridrl.envs.features import ActionConsequences
+from gridrl.envs.features import ActionConsequences, DCObjective
 from gridrl.envs.frequency_env import FrequencyControlEnv, apply_redispatch
 from gridrl.grid import load_grid
 from gridrl.scenarios.problem import ControlProblem
@@ -63,6 +63,40 @@ def test_critic_with_features_passes_gradients_to_the_action(ieee118):
     # the features change with the action: moving every plant up shifts the predicted flows
     up = features(obs, torch.ones(8, grid.n_plant)) - features(obs, torch.zeros(8, grid.n_plant))
     assert up.abs().max() > 0.01
+
+
+def test_dc_objective_is_the_loss_change_and_the_loading_penalty_and_steers_the_ac_outcome(ieee118):
+    """DCObjective by hand from ActionConsequences; Adam steps on it from the proportional benchmark (which
+    overflows on every ieee118 snapshot) lower both the overflows and the losses of the AC power flow."""
+    grid, problem = ieee118
+    n = 64
+    env = FrequencyControlEnv(grid, batch_size=(n,), seed=5, problem=problem, action_mode="benchmark_residual")
+    td = env.reset()
+    obs = td["observation"]
+    features = ActionConsequences(problem, "benchmark_residual")
+    objective = DCObjective(features, e2=100.0, margin=0.95, penalty=100.0)
+    action = torch.rand(n, grid.n_plant) * 2.0 - 1.0
+    out = features(obs, action)
+    by_hand = out[:, -1] + 100.0 * ((out[:, :-1] + 1.0 - 0.95).clamp_min(0.0) ** 2).sum(-1)  # 100 MW / E2 = 1
+    assert torch.allclose(objective(obs, action), by_hand)
+
+    def ac_outcome(action):
+        step = FrequencyControlEnv(grid, batch_size=(n,), seed=5, problem=problem, action_mode="benchmark_residual")
+        start = step.reset()
+        start["action"] = action.detach()
+        after = step.step(start)["next"]
+        return after["overflow_count"].reshape(-1).numpy(), after["loss_mw"].reshape(-1).double().numpy()
+
+    z = torch.zeros(n, grid.n_plant, requires_grad=True)
+    optim = torch.optim.Adam([z], lr=0.02)
+    for _ in range(150):
+        optim.zero_grad()
+        objective(obs, torch.tanh(z)).sum().backward()
+        optim.step()
+    overflows_before, losses_before = ac_outcome(torch.zeros(n, grid.n_plant))
+    overflows_after, losses_after = ac_outcome(torch.tanh(z))
+    assert (overflows_before > 0).all() and (overflows_after > 0).mean() <= 0.1
+    assert losses_after.mean() < losses_before.mean() - 5.0  # MW
 
 
 def test_critic_features_config_is_checked(tmp_path):

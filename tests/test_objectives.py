@@ -285,6 +285,26 @@ def test_cost_critic_td_target(version):
     )
 
 
+def test_all_terminal_batches_take_rewards_and_costs_as_targets_as_the_general_path_does(monkeypatch):
+    """One-step episodes: every transition is terminal, so the targets skip the next-state actor and target
+    critics; the reward and cost critics' losses are those of the general (bootstrapping, masked) path."""
+    batch = make_batch(seed=4)
+    batch["next", "terminated"] = torch.ones(BATCH, 1, dtype=torch.bool)
+    batch["next", "done"] = torch.ones(BATCH, 1, dtype=torch.bool)
+    ssac = make_loss(gamma=0.9)
+    with torch.no_grad():  # target critics apart from the online ones: the general path's value is not 0
+        ssac.target_qvalue_network_params.apply_(lambda p: p.add_(0.3))
+        ssac.target_cost_qvalue_network_params.apply_(lambda p: p.add_(0.3))
+    short = ssac.qvalue_v2_loss(batch)[0], ssac.cost_qvalue_loss(batch)[0]
+    monkeypatch.setattr(ssac, "_bootstraps_nothing", lambda td: False)
+    general = ssac.qvalue_v2_loss(batch)[0], ssac.cost_qvalue_loss(batch)[0]
+    for got, expected in zip(short, general):
+        torch.testing.assert_close(got, expected)
+    mixed = make_batch(seed=4)  # a non-terminal transition: the general path, whatever the batch
+    monkeypatch.undo()
+    assert not ssac._bootstraps_nothing(mixed) and ssac._bootstraps_nothing(batch)
+
+
 def test_default_cost_critic_is_a_fresh_copy_and_custom_one_is_used():
     ssac = make_loss(2)
     assert ssac.cost_qvalue_network.out_keys == ["state_action_cost_value"]

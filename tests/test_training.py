@@ -72,8 +72,9 @@ def test_greedy_improvement_kept_when_validated_undone_when_not_and_never_repeat
     trained = train(_cfg(tmp_path, *small), run)
     assert trained["greedy"] is None
     before = policy_weights(run)
-    wrecked = tmp_path / "wrecked"
+    wrecked, on_dc = tmp_path / "wrecked", tmp_path / "dc"
     shutil.copytree(run, wrecked)
+    shutil.copytree(run, on_dc)
 
     # a finished run launched again with greedy updates: no more env steps, the improvement only
     cfg = _cfg(tmp_path, *small, "algo.greedy_updates=40", "algo.greedy_lr=1e-4")
@@ -100,3 +101,11 @@ def test_greedy_improvement_kept_when_validated_undone_when_not_and_never_repeat
     greedy = result["greedy"]
     assert greedy["updates_kept"] == 0 and greedy["updates"] == 40 and greedy["cost_weight_final"] == 64.0
     assert all(torch.equal(before[k], v) for k, v in policy_weights(wrecked).items())
+
+    # the DC model in place of the reward critics: its objective rises, the validation losses fall
+    result = train(_cfg(tmp_path, *small, "algo.greedy_updates=40", "algo.greedy_objective=dc"), on_dc)
+    greedy = result["greedy"]
+    print(greedy)
+    assert greedy["objective"] == "dc" and greedy["updates"] >= 40 and greedy["updates_kept"] > 0
+    assert greedy["objective_after"] > greedy["objective_before"]
+    assert greedy["validation_loss_mw_after"] < greedy["validation_loss_mw_before"]

@@ -39,3 +39,8 @@ greedy_checks: 4          # in this many rounds, each kept only if it solves as 
 greedy_validation: 1000   #   (of this many, drawn from the training distribution with their own seed) at lower losses
 greedy_cost_weight: 1.0   # SSAC: weight of the cost critic in them (plain SAC: 0, its own objective)
 greedy_retries: 3         # SSAC: a round that solves fewer is taken again with 4x the cost weight, this many times
+greedy_objective: critics  # critics: the reward critics' value | dc: the DC model's loss change / E2 and a penalty
+                           #   on loadings above greedy_dc_margin stand in for the reward critics (raw observations;
+                           #   gridrl.envs.features.DCObjective) | critics_dc: both; SSAC's cost critic weighs in as above
+greedy_dc_margin: 0.95
+greedy_dc_penalty: 100.0

@@ -25,6 +25,8 @@ from gridrl.scenarios.problem import ControlProblem
 
 #: ``algo.critic_features`` choices: none (the paper's critics) | dc (``ActionConsequences`` appended)
 CRITIC_FEATURES = ("none", "dc")
+#: ``algo.greedy_objective`` choices: the reward critics | the DC model (``DCObjective``) | both
+GREEDY_OBJECTIVES = ("critics", "dc", "critics_dc")
 
 
 def observation_slices(grid) -> dict[str, slice]:
@@ -141,3 +143,22 @@ class ActionConsequences(nn.Module):
         branch_shift = move @ self.branch_ptdf.T
         loss_change_mw = (self.branch_r_pu * branch_shift * (2.0 * branch_p + branch_shift)).sum(-1) / self.base_mva
         return torch.cat([self._loading_frac(observation, move) - 1.0, loss_change_mw.unsqueeze(-1) / 100.0], dim=-1)
+
+
+class DCObjective(nn.Module):
+    """(B,) DC-model objective of (B, obs_size) raw observations and (B, n_actions) actions, in eq. 22's reward
+    units, lower is better: the predicted change in losses / E2 (eq. 22's safe reward moves by minus it) plus
+    ``penalty`` x the sum over monitored elements of the squared predicted loading above ``margin`` x their
+    limit. What the greedy improvement may optimise in place of the reward critics
+    (``algo.greedy_objective``): the DC loss change follows the AC power flow's at correlation 0.997 on ieee118,
+    where a critic learns it from noisy samples across eq. 22's cliff."""
+
+    def __init__(self, consequences: ActionConsequences, e2: float, margin: float, penalty: float):
+        super().__init__()
+        self.consequences, self.e2, self.margin, self.penalty = consequences, float(e2), float(margin), float(penalty)
+
+    def forward(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        features = self.consequences(observation, action)
+        loading, loss_change_mw = features[..., :-1] + 1.0, features[..., -1] * 100.0
+        excess = (loading - self.margin).clamp_min(0.0)
+        return loss_change_mw / self.e2 + self.penalty * excess.square().sum(-1)

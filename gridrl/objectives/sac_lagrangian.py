@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
@@ -475,28 +476,59 @@ class SACLagrangianLoss(SACLoss):
         }
 
     def greedy_actor_loss(
-        self, actor: TensorDictModule, tensordict: TensorDictBase, cost_weight: float = 0.0
+        self,
+        actor: TensorDictModule,
+        tensordict: TensorDictBase,
+        cost_weight: float = 0.0,
+        model: Callable[[TensorDictBase, Tensor], Tensor] | None = None,
+        reward_critic: bool = True,
     ) -> Tensor:
         r"""Deterministic improvement of ``actor`` on the learned critics (beyond the paper):
         :math:`\operatorname{mean}_s [-\min_i Q_i(s, \mu(s)) + w \max_j Q_c^j(s, \mu(s))]` with
         :math:`\mu` the actor's deterministic action (what is evaluated and deployed) and ``cost_weight`` w.
         No entropy term: the stochastic policy's mean keeps a margin to the critics' maximum that only its
         exploration noise needs. Critics detached; ``actor`` reads ``tensordict``'s observation (a module
-        with its own parameters, e.g. the Polyak-averaged actor)."""
+        with its own parameters, e.g. the Polyak-averaged actor).
+
+        ``model(tensordict, action)``: a differentiable per-sample term (shape ``B``, in reward units, lower is
+        better) added to it, e.g. a network model's loss change and loading penalty; ``reward_critic=False``
+        leaves the reward critics out, so that the model stands in for them."""
         with set_exploration_type(ExplorationType.DETERMINISTIC):
             action = actor(tensordict.select(*actor.in_keys, strict=False).copy())[self.tensor_keys.action]
-        td_q = tensordict.select(*self.qvalue_network.in_keys, strict=False)
-        td_q.set(self.tensor_keys.action, action)
-        td_q = self._vmap_qnetworkN0(td_q, self.qvalue_network_params.detach())
-        loss = -td_q.get(self.tensor_keys.state_action_value).min(0)[0].squeeze(-1)
+        loss = torch.zeros(action.shape[:-1], dtype=action.dtype)
+        if reward_critic:
+            td_q = tensordict.select(*self.qvalue_network.in_keys, strict=False)
+            td_q.set(self.tensor_keys.action, action)
+            td_q = self._vmap_qnetworkN0(td_q, self.qvalue_network_params.detach())
+            loss = loss - td_q.get(self.tensor_keys.state_action_value).min(0)[0].squeeze(-1)
         if cost_weight:
             td_qc = tensordict.select(*self.cost_qvalue_network.in_keys, strict=False)
             td_qc.set(self.tensor_keys.action, action)
             td_qc = self._vmap_cost_qnetworkN0(td_qc, self.cost_qvalue_network_params.detach())
             loss = loss + cost_weight * td_qc.get(self.tensor_keys.state_action_cost_value).max(0)[0].squeeze(-1)
+        if model is not None:
+            loss = loss + model(tensordict, action)
         return loss.mean()
 
+    def _bootstraps_nothing(self, tensordict: TensorDictBase) -> bool:
+        """Whether every transition of ``tensordict`` is terminal (one-step episodes: always), so that its TD(0)
+        targets are its rewards and costs, without the next-state actor and target critics the general path
+        evaluates only to mask them out."""
+        terminated = tensordict.get(("next", self.tensor_keys.terminated), None)
+        return terminated is not None and bool(terminated.all())
+
+    def _terminal_target(self, tensordict: TensorDictBase, key: NestedKey) -> Tensor:
+        value = tensordict.get(("next", key)).detach().float()
+        return value.squeeze(-1) if value.ndim > 1 else value
+
+    def _compute_target_v2(self, tensordict: TensorDictBase) -> Tensor:
+        if self._bootstraps_nothing(tensordict):
+            return self._terminal_target(tensordict, self.tensor_keys.reward)
+        return super()._compute_target_v2(tensordict)
+
     def _compute_cost_target(self, tensordict: TensorDictBase) -> Tensor:
+        if self._bootstraps_nothing(tensordict):
+            return self._terminal_target(tensordict, self.tensor_keys.cost)
         with torch.no_grad():
             next_tensordict = tensordict.get("next").copy()
             with (

@@ -122,6 +122,16 @@ class _References:
         return np.where(ok, 100.0 * (self.bench_loss - loss) / self.bench_loss, np.nan)
 
 
+def _greedy_cell(greedy: dict | None) -> str:
+    """The training table's summary of a run's greedy improvement (``algo.greedy_updates``)."""
+    if not greedy:
+        return "-"
+    return (
+        f"{greedy.get('objective', 'critics')}, {greedy['updates_kept']} / {greedy['updates']}, "
+        f"{greedy['validation_loss_mw_before']:.2f} -> {greedy['validation_loss_mw_after']:.2f}"
+    )
+
+
 def _training_curves(runs: list[dict]) -> dict[str, dict]:
     """Per algo: frames and the eval_return of every seed (progress.csv), aligned on common frames."""
     curves: dict[str, dict] = {}
@@ -580,13 +590,14 @@ def _markdown(report: dict, counts: dict) -> str:
             "## Training",
             "",
             "| Agent | exploration | env steps | seconds | peak memory (MB) | overflows met while training "
-            "(cumulative cost) | rejected draws stored unexecuted |",
-            "|---|---|---|---|---|---|---|",
+            "(cumulative cost) | rejected draws stored unexecuted | greedy step: objective, updates kept / taken, "
+            "validation losses (MW) |",
+            "|---|---|---|---|---|---|---|---|",
         ]
         lines += [
             f"| {a['label']} | {a.get('safe_exploration', 'none')} | {a['train_frames']} | {a['train_seconds']:.0f} | "
             f"{_fmt(a.get('peak_rss_mb'), digits=0)} | {a['train_cost_cumulative']:.0f} | "
-            f"{a.get('rejected_transitions', 0)} |"
+            f"{a.get('rejected_transitions', 0)} | {_greedy_cell(a.get('greedy'))} |"
             for a in train
         ]
         by_algo: dict[str, list[float]] = {}

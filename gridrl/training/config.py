@@ -8,7 +8,7 @@ from pathlib import Path
 
 from omegaconf import DictConfig, OmegaConf
 
-from gridrl.envs.features import CRITIC_FEATURES
+from gridrl.envs.features import CRITIC_FEATURES, GREEDY_OBJECTIVES
 from gridrl.envs.frequency_env import ACTION_MODES
 from gridrl.envs.transforms import C_SYS_KEYS, C_SYS_MARGIN, REWARD_VARIANTS, nominal_c_sys, safe_reward_floor
 from gridrl.errors import InputError
@@ -135,6 +135,14 @@ def validate_config(cfg: DictConfig) -> None:
     check_integer(cfg, "algo.greedy_retries", low=0)
     check_integer(cfg, "algo.greedy_validation", low=1)
     check_number(cfg, "algo.greedy_cost_weight", low=0)
+    check_choice(cfg, "algo.greedy_objective", GREEDY_OBJECTIVES)
+    check_number(cfg, "algo.greedy_dc_margin", low=0, open_low=True)
+    check_number(cfg, "algo.greedy_dc_penalty", low=0)
+    if cfg.algo.greedy_objective != "critics" and (OmegaConf.select(cfg, "algo.observation_projection") or 0) > 0:
+        raise ConfigError(
+            f"config algo.greedy_objective={cfg.algo.greedy_objective!r}: the DC model reads raw observations, but "
+            f"algo.observation_projection={cfg.algo.observation_projection} stores projected ones (use critics)"
+        )
     check_number(cfg, "algo.gamma", low=0, high=1, open_low=True)
     check_number(cfg, "algo.tau", low=0, high=1, open_low=True)
     check_number(cfg, "algo.policy_average_decay", low=0, high=1, open_high=True)

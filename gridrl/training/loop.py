@@ -9,6 +9,7 @@ import csv
 import json
 import resource
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
@@ -20,7 +21,7 @@ from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from tqdm.auto import tqdm
 
-from gridrl.envs.features import ActionConsequences
+from gridrl.envs.features import ActionConsequences, DCObjective
 from gridrl.scenarios.dataset import DATASET_VERSION, DatasetConfig, grid_fingerprint, load_dataset, make_dataset
 from gridrl.scenarios.problem import ControlProblem
 from gridrl.training.builders import (
@@ -504,6 +505,7 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
     # random actions would only add overflows to a cloned policy's first experience
     warmup_frames = 0 if setup.bc_data is not None else int(cfg.collector.init_random_frames)
     random_frames = max(warmup_frames - progress.frames, 0)
+    model = greedy_model(cfg, setup)  # built before any env step: a grid it cannot serve is refused now
     policy = learner.actor
     if cfg.algo.get("safe_exploration", "none") == "dc":  # the screen draws the warm-up's random actions too
         policy = exploration_policy(cfg, setup, random_frames)
@@ -553,7 +555,7 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
                 break
     bar.close()
     if int(cfg.algo.get("greedy_updates") or 0) > 0 and progress.greedy is None:
-        progress.greedy = greedy_improvement(cfg, setup)
+        progress.greedy = greedy_improvement(cfg, setup, model)
         checkpoint(run_dir, setup, progress, collector)
     collector.shutdown()
     log.close()
@@ -609,7 +611,21 @@ def validation_split(cfg: DictConfig, setup: Setup) -> TensorDict:
     return cached_split(setup.grid, out, config, grid_fingerprint(setup.problem))[1]
 
 
-def greedy_improvement(cfg: DictConfig, setup: Setup) -> dict:
+def greedy_model(cfg: DictConfig, setup: Setup) -> Callable[[TensorDict, torch.Tensor], torch.Tensor] | None:
+    """``algo.greedy_objective`` dc / critics_dc: the DC model's term of the greedy objective (``DCObjective`` of
+    the replay batch's raw observations and the actor's action); None with ``critics`` or no greedy step."""
+    if int(cfg.algo.greedy_updates) == 0 or cfg.algo.greedy_objective == "critics":
+        return None
+    dc = DCObjective(
+        ActionConsequences(setup.problem, cfg.env.action_mode),
+        e2=float(cfg.env.reward.e2),
+        margin=float(cfg.algo.greedy_dc_margin),
+        penalty=float(cfg.algo.greedy_dc_penalty),
+    )
+    return lambda batch, action: dc(batch.get("observation"), action)
+
+
+def greedy_improvement(cfg: DictConfig, setup: Setup, model=None) -> dict:
     """Deterministic improvement of the evaluated policy on the final critics (beyond the paper): Adam steps
     on ``SACLagrangianLoss.greedy_actor_loss`` over replay batches, ``algo.greedy_updates`` in all, in
     ``algo.greedy_checks`` rounds, each checked on a validation split (``validation_split``). A round is kept
@@ -617,7 +633,9 @@ def greedy_improvement(cfg: DictConfig, setup: Setup) -> dict:
     the first round that solves fewer ends it, and the policy returns to the last kept round. SSAC weighs its
     cost critic in by ``algo.greedy_cost_weight`` and, up to ``algo.greedy_retries`` times, takes a round that
     solves fewer again from its start with four times the weight; plain SAC keeps its own objective (weight 0).
-    ``updates`` counts every step taken, undone ones included; ``updates_kept`` those in the returned policy."""
+    ``model`` (``greedy_model``) adds the DC model's term; with ``algo.greedy_objective=dc`` it stands in for the
+    reward critics. ``updates`` counts every step taken, undone ones included; ``updates_kept`` those in the
+    returned policy."""
     learner, n, rounds = setup.learner, int(cfg.algo.greedy_updates), int(cfg.algo.greedy_checks)
     if len(setup.buffer) < int(cfg.optim.batch_size):
         raise ConfigError(
@@ -625,6 +643,7 @@ def greedy_improvement(cfg: DictConfig, setup: Setup) -> dict:
             f"a batch (a run resumed from a checkpoint saved with checkpoint.save_buffer=false)"
         )
     weight = float(cfg.algo.greedy_cost_weight) if cfg.algo.safe else 0.0
+    reward_critic = cfg.algo.greedy_objective != "dc"
     policy, validation = learner.policy, validation_split(cfg, setup)
     # the replay buffer holds projected observations where there is a projection: train the layers after it
     actor = after_projection(policy) if learner.projection is not None else policy
@@ -640,7 +659,7 @@ def greedy_improvement(cfg: DictConfig, setup: Setup) -> dict:
     optim = torch.optim.Adam(params, lr=float(cfg.algo.greedy_lr))
     probe = setup.buffer.sample()
     with torch.no_grad():
-        objective_before = -float(learner.loss.greedy_actor_loss(actor, probe, weight))
+        objective_before = -float(learner.loss.greedy_actor_loss(actor, probe, weight, model, reward_critic))
     success_before, loss_before = check()
     kept, best_loss, best_state, done, applied = 0, loss_before, copy.deepcopy(policy.state_dict()), 0, 0
     retries, cost_weight, r = (int(cfg.algo.greedy_retries) if weight > 0 else 0), weight, 0
@@ -648,7 +667,7 @@ def greedy_improvement(cfg: DictConfig, setup: Setup) -> dict:
         start = copy.deepcopy(policy.state_dict()), copy.deepcopy(optim.state_dict())
         steps = n // rounds + (1 if r < n % rounds else 0)
         for _ in range(steps):
-            loss = learner.loss.greedy_actor_loss(actor, setup.buffer.sample(), cost_weight)
+            loss = learner.loss.greedy_actor_loss(actor, setup.buffer.sample(), cost_weight, model, reward_critic)
             optim.zero_grad()
             loss.backward()
             optim.step()
@@ -669,7 +688,7 @@ def greedy_improvement(cfg: DictConfig, setup: Setup) -> dict:
     for p, flag in zip(params, grad_before):
         p.requires_grad_(flag)
     with torch.no_grad():
-        objective_after = -float(learner.loss.greedy_actor_loss(actor, probe, weight))
+        objective_after = -float(learner.loss.greedy_actor_loss(actor, probe, weight, model, reward_critic))
     print(
         f"greedy improvement: {kept} of {done} updates kept, objective {objective_before:.4f} -> "
         f"{objective_after:.4f}, validation losses {loss_before:.2f} -> {best_loss:.2f} MW"
@@ -677,6 +696,7 @@ def greedy_improvement(cfg: DictConfig, setup: Setup) -> dict:
     return {
         "updates": done,
         "updates_kept": kept,
+        "objective": str(cfg.algo.greedy_objective),
         "cost_weight": weight,
         "cost_weight_final": cost_weight,
         "objective_before": objective_before,
