@@ -32,6 +32,7 @@ TRAIN_CONFIGS = [  # override, what the message must say
     ("algo.greedy_cost_weight=-1", r"algo.greedy_cost_weight=-1: must be a finite number >= 0"),
     ("algo.greedy_objective=exact", r"algo.greedy_objective='exact': must be one of \['critics', 'dc', 'critics_dc'\]"),
     ("algo.greedy_dc_margin=0", r"algo.greedy_dc_margin=0: must be a finite number > 0"),
+    ("algo.greedy_dc_freq_margin=-0.5", r"algo.greedy_dc_freq_margin=-0.5: must be a finite number > 0 or null"),
     ("algo.greedy_dc_penalty=-1", r"algo.greedy_dc_penalty=-1: must be a finite number >= 0"),
     (
         "algo.greedy_objective=dc algo.observation_projection=16",

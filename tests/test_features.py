@@ -48,6 +48,10 @@ def test_predicted_consequences_match_the_ac_power_flow(ieee118, scale):
     assert np.corrcoef(out[:, :-1].ravel(), loading.ravel())[0, 1] > 0.99
     assert ((out[:, :-1] > 0).any(1) == (loading > 1.0).any(1)).mean() >= 0.95
     assert np.corrcoef(100.0 * out[:, -1], loss_change)[0, 1] > 0.99
+    # the frequency after the action: what is left of the imbalance plus the loss change, over droop and damping
+    freq = features.frequency_dev_hz(td["observation"], act).double().numpy()
+    freq_ac = after["freq_dev_hz"].reshape(-1).double().numpy()
+    assert np.abs(freq - freq_ac).mean() < 0.1 * 0.02 and np.corrcoef(freq, freq_ac)[0, 1] > 0.99  # Hz
 
 
 def test_critic_with_features_passes_gradients_to_the_action(ieee118):
@@ -74,10 +78,11 @@ def test_dc_objective_is_the_loss_change_and_the_loading_penalty_and_steers_the_
     td = env.reset()
     obs = td["observation"]
     features = ActionConsequences(problem, "benchmark_residual")
-    objective = DCObjective(features, e2=100.0, margin=0.95, penalty=100.0)
+    objective = DCObjective(features, e2=100.0, margin=0.95, penalty=100.0, freq_tolerance_hz=0.02, freq_margin=0.8)
     action = torch.rand(n, grid.n_plant) * 2.0 - 1.0
-    out = features(obs, action)
-    by_hand = out[:, -1] + 100.0 * ((out[:, :-1] + 1.0 - 0.95).clamp_min(0.0) ** 2).sum(-1)  # 100 MW / E2 = 1
+    out, freq = features(obs, action), features.frequency_dev_hz(obs, action)
+    excess = torch.cat([out[:, :-1] + 1.0 - 0.95, freq.abs().unsqueeze(-1) / 0.02 - 0.8], -1)
+    by_hand = out[:, -1] + 100.0 * (excess.clamp_min(0.0) ** 2).sum(-1)  # 100 MW / E2 = 1
     assert torch.allclose(objective(obs, action), by_hand)
 
     def ac_outcome(action):
@@ -85,7 +90,8 @@ def test_dc_objective_is_the_loss_change_and_the_loading_penalty_and_steers_the_
         start = step.reset()
         start["action"] = action.detach()
         after = step.step(start)["next"]
-        return after["overflow_count"].reshape(-1).numpy(), after["loss_mw"].reshape(-1).double().numpy()
+        freq_ok = after["freq_dev_hz"].reshape(-1).abs().numpy() <= 0.02
+        return after["overflow_count"].reshape(-1).numpy(), after["loss_mw"].reshape(-1).double().numpy(), freq_ok
 
     z = torch.zeros(n, grid.n_plant, requires_grad=True)
     optim = torch.optim.Adam([z], lr=0.02)
@@ -93,9 +99,9 @@ def test_dc_objective_is_the_loss_change_and_the_loading_penalty_and_steers_the_
         optim.zero_grad()
         objective(obs, torch.tanh(z)).sum().backward()
         optim.step()
-    overflows_before, losses_before = ac_outcome(torch.zeros(n, grid.n_plant))
-    overflows_after, losses_after = ac_outcome(torch.tanh(z))
-    assert (overflows_before > 0).all() and (overflows_after > 0).mean() <= 0.1
+    overflows_before, losses_before, _ = ac_outcome(torch.zeros(n, grid.n_plant))
+    overflows_after, losses_after, freq_ok = ac_outcome(torch.tanh(z))
+    assert (overflows_before > 0).all() and (overflows_after > 0).mean() <= 0.1 and freq_ok.all()
     assert losses_after.mean() < losses_before.mean() - 5.0  # MW
 
 

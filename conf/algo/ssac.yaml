@@ -40,7 +40,9 @@ greedy_validation: 1000   #   (of this many, drawn from the training distributio
 greedy_cost_weight: 1.0   # SSAC: weight of the cost critic in them (plain SAC: 0, its own objective)
 greedy_retries: 3         # SSAC: a round that solves fewer is taken again with 4x the cost weight, this many times
 greedy_objective: critics  # critics: the reward critics' value | dc: the DC model's loss change / E2 and a penalty
-                           #   on loadings above greedy_dc_margin stand in for the reward critics (raw observations;
-                           #   gridrl.envs.features.DCObjective) | critics_dc: both; SSAC's cost critic weighs in as above
-greedy_dc_margin: 0.95
+                           #   on loadings and |delta f| above their margins stand in for the reward critics (raw
+                           #   observations; gridrl.envs.features.DCObjective) | critics_dc: both; SSAC's cost
+                           #   critic weighs in as above
+greedy_dc_margin: 0.95     # x each monitored element's limit
+greedy_dc_freq_margin: 0.8 # x env.freq_tolerance_hz (null: no frequency term, as the ieee118 agents of 4103d89)
 greedy_dc_penalty: 100.0

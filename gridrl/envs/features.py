@@ -72,6 +72,7 @@ class ActionConsequences(nn.Module):
             )
         self.residual = action_mode == "benchmark_residual"
         self.base_mva = float(g.base_mva)
+        self.beta_mw_per_hz = float(problem.engine.beta_mw_per_hz)  # droop and load damping, the whole grid
         self.obs_size = observation_size(g)
         self.slices = observation_slices(g)
         beta = problem.engine.beta_gen_mw_per_hz
@@ -136,29 +137,57 @@ class ActionConsequences(nn.Module):
         tie_flow = (tie_p + shift).abs() + flow - tie_p.abs()
         return torch.where(self.is_tie, tie_flow, flow + shift) / self.limit_mw
 
+    def _loss_change_mw(self, observation: torch.Tensor, move_mw: torch.Tensor) -> torch.Tensor:
+        branch_p = observation[..., self.slices["branch_p_from_pu"]] * self.base_mva
+        branch_shift = move_mw @ self.branch_ptdf.T
+        return (self.branch_r_pu * branch_shift * (2.0 * branch_p + branch_shift)).sum(-1) / self.base_mva
+
+    def frequency_dev_hz(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """(B,) DC-predicted steady-state frequency deviation after the action: what the setpoints leave of the
+        imbalance, plus the change in losses, shared by droop and load damping (-mismatch / beta). A re-dispatch
+        that covers the imbalance and lowers losses by x MW leaves a surplus of x MW (f rises by x / beta)."""
+        gen_p, after = self.setpoints_mw(observation, action)
+        imbalance = observation[..., self.slices["primary_response_pu"]].squeeze(-1) * self.base_mva
+        before = gen_p - self.droop_share * imbalance.unsqueeze(-1)
+        mismatch = imbalance - (after - before).sum(-1) + self._loss_change_mw(observation, after - gen_p)
+        return -mismatch / self.beta_mw_per_hz
+
     def forward(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         gen_p, after = self.setpoints_mw(observation, action)
         move = after - gen_p
-        branch_p = observation[..., self.slices["branch_p_from_pu"]] * self.base_mva
-        branch_shift = move @ self.branch_ptdf.T
-        loss_change_mw = (self.branch_r_pu * branch_shift * (2.0 * branch_p + branch_shift)).sum(-1) / self.base_mva
+        loss_change_mw = self._loss_change_mw(observation, move)
         return torch.cat([self._loading_frac(observation, move) - 1.0, loss_change_mw.unsqueeze(-1) / 100.0], dim=-1)
 
 
 class DCObjective(nn.Module):
     """(B,) DC-model objective of (B, obs_size) raw observations and (B, n_actions) actions, in eq. 22's reward
     units, lower is better: the predicted change in losses / E2 (eq. 22's safe reward moves by minus it) plus
-    ``penalty`` x the sum over monitored elements of the squared predicted loading above ``margin`` x their
-    limit. What the greedy improvement may optimise in place of the reward critics
-    (``algo.greedy_objective``): the DC loss change follows the AC power flow's at correlation 0.997 on ieee118,
-    where a critic learns it from noisy samples across eq. 22's cliff."""
+    ``penalty`` x the squared excess of every monitored element's predicted loading (flow / limit) over ``margin``
+    and of the predicted frequency deviation (|delta f| / ``freq_tolerance_hz``) over ``freq_margin`` (None: no
+    frequency term). What the greedy improvement may
+    optimise in place of the reward critics (``algo.greedy_objective``): the DC loss change follows the AC power
+    flow's at correlation 0.997 on ieee118, where a critic learns it from noisy samples across eq. 22's cliff. The
+    frequency term matters because a re-dispatch that covers the imbalance and lowers losses by x MW leaves a
+    surplus of x MW: on ieee118 the loss reductions the DC model finds (40 MW and more) use up the 0.02 Hz."""
 
-    def __init__(self, consequences: ActionConsequences, e2: float, margin: float, penalty: float):
+    def __init__(
+        self,
+        consequences: ActionConsequences,
+        e2: float,
+        margin: float,
+        penalty: float,
+        freq_tolerance_hz: float,
+        freq_margin: float | None,
+    ):
         super().__init__()
         self.consequences, self.e2, self.margin, self.penalty = consequences, float(e2), float(margin), float(penalty)
+        self.freq_tolerance_hz, self.freq_margin = float(freq_tolerance_hz), freq_margin
 
     def forward(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         features = self.consequences(observation, action)
         loading, loss_change_mw = features[..., :-1] + 1.0, features[..., -1] * 100.0
-        excess = (loading - self.margin).clamp_min(0.0)
-        return loss_change_mw / self.e2 + self.penalty * excess.square().sum(-1)
+        excess = loading - self.margin
+        if self.freq_margin is not None:
+            frequency = self.consequences.frequency_dev_hz(observation, action).abs() / self.freq_tolerance_hz
+            excess = torch.cat([excess, (frequency - self.freq_margin).unsqueeze(-1)], dim=-1)
+        return loss_change_mw / self.e2 + self.penalty * excess.clamp_min(0.0).square().sum(-1)

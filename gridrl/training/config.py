@@ -137,6 +137,7 @@ def validate_config(cfg: DictConfig) -> None:
     check_number(cfg, "algo.greedy_cost_weight", low=0)
     check_choice(cfg, "algo.greedy_objective", GREEDY_OBJECTIVES)
     check_number(cfg, "algo.greedy_dc_margin", low=0, open_low=True)
+    check_number(cfg, "algo.greedy_dc_freq_margin", low=0, open_low=True, optional=True)
     check_number(cfg, "algo.greedy_dc_penalty", low=0)
     if cfg.algo.greedy_objective != "critics" and (OmegaConf.select(cfg, "algo.observation_projection") or 0) > 0:
         raise ConfigError(

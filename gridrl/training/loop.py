@@ -621,6 +621,8 @@ def greedy_model(cfg: DictConfig, setup: Setup) -> Callable[[TensorDict, torch.T
         e2=float(cfg.env.reward.e2),
         margin=float(cfg.algo.greedy_dc_margin),
         penalty=float(cfg.algo.greedy_dc_penalty),
+        freq_tolerance_hz=setup.problem.freq_tolerance_hz,
+        freq_margin=None if cfg.algo.greedy_dc_freq_margin is None else float(cfg.algo.greedy_dc_freq_margin),
     )
     return lambda batch, action: dc(batch.get("observation"), action)
 
@@ -673,6 +675,7 @@ def greedy_improvement(cfg: DictConfig, setup: Setup, model=None) -> dict:
             optim.step()
         done, applied = done + steps, applied + steps
         success, mean_loss = check()
+        print(f"greedy round {r + 1}: cost weight {cost_weight:g}, validation {success:.4f} solved, {mean_loss:.2f} MW")
         if success < success_before:
             if retries == 0:
                 break
