@@ -137,26 +137,27 @@ class ActionConsequences(nn.Module):
         tie_flow = (tie_p + shift).abs() + flow - tie_p.abs()
         return torch.where(self.is_tie, tie_flow, flow + shift) / self.limit_mw
 
-    def _loss_change_mw(self, observation: torch.Tensor, move_mw: torch.Tensor) -> torch.Tensor:
-        branch_p = observation[..., self.slices["branch_p_from_pu"]] * self.base_mva
-        branch_shift = move_mw @ self.branch_ptdf.T
-        return (self.branch_r_pu * branch_shift * (2.0 * branch_p + branch_shift)).sum(-1) / self.base_mva
-
-    def frequency_dev_hz(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        """(B,) DC-predicted steady-state frequency deviation after the action: what the setpoints leave of the
-        imbalance, plus the change in losses, shared by droop and load damping (-mismatch / beta). A re-dispatch
-        that covers the imbalance and lowers losses by x MW leaves a surplus of x MW (f rises by x / beta)."""
-        gen_p, after = self.setpoints_mw(observation, action)
-        imbalance = observation[..., self.slices["primary_response_pu"]].squeeze(-1) * self.base_mva
-        before = gen_p - self.droop_share * imbalance.unsqueeze(-1)
-        mismatch = imbalance - (after - before).sum(-1) + self._loss_change_mw(observation, after - gen_p)
-        return -mismatch / self.beta_mw_per_hz
-
-    def forward(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+    def predict(self, observation: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """One pass of eq. 18 and the DC model: (B, n_monitored) loading (flow / limit) of every monitored element,
+        (B,) change in losses (MW) and (B,) steady-state frequency deviation (Hz) after the action. The frequency:
+        the setpoints' move from the observed outputs (which already hold primary response, the droop shares summing
+        to 1) less the change in losses is the surplus that droop and load damping share, so a re-dispatch that
+        covers the imbalance and lowers losses by x MW raises f by x / beta."""
         gen_p, after = self.setpoints_mw(observation, action)
         move = after - gen_p
-        loss_change_mw = self._loss_change_mw(observation, move)
-        return torch.cat([self._loading_frac(observation, move) - 1.0, loss_change_mw.unsqueeze(-1) / 100.0], dim=-1)
+        branch_p = observation[..., self.slices["branch_p_from_pu"]] * self.base_mva
+        branch_shift = move @ self.branch_ptdf.T
+        loss_change_mw = (self.branch_r_pu * branch_shift * (2.0 * branch_p + branch_shift)).sum(-1) / self.base_mva
+        freq_dev_hz = (move.sum(-1) - loss_change_mw) / self.beta_mw_per_hz
+        return self._loading_frac(observation, move), loss_change_mw, freq_dev_hz
+
+    def frequency_dev_hz(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """(B,) DC-predicted steady-state frequency deviation after the action (``predict``)."""
+        return self.predict(observation, action)[2]
+
+    def forward(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        loading, loss_change_mw, _ = self.predict(observation, action)
+        return torch.cat([loading - 1.0, loss_change_mw.unsqueeze(-1) / 100.0], dim=-1)
 
 
 class DCObjective(nn.Module):
@@ -184,10 +185,9 @@ class DCObjective(nn.Module):
         self.freq_tolerance_hz, self.freq_margin = float(freq_tolerance_hz), freq_margin
 
     def forward(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        features = self.consequences(observation, action)
-        loading, loss_change_mw = features[..., :-1] + 1.0, features[..., -1] * 100.0
+        loading, loss_change_mw, freq_dev_hz = self.consequences.predict(observation, action)
         excess = loading - self.margin
         if self.freq_margin is not None:
-            frequency = self.consequences.frequency_dev_hz(observation, action).abs() / self.freq_tolerance_hz
+            frequency = freq_dev_hz.abs() / self.freq_tolerance_hz
             excess = torch.cat([excess, (frequency - self.freq_margin).unsqueeze(-1)], dim=-1)
         return loss_change_mw / self.e2 + self.penalty * excess.clamp_min(0.0).square().sum(-1)
