@@ -75,6 +75,16 @@ def test_report_for_two_seeds_and_plain_sac(tmp_path):
         assert check["outcome_changes"] >= round(changed)
     ensemble16 = EnsembleDecider.from_report(ControlProblem(load_grid("ieee39")), out16)
     assert ensemble16.policies[0].meta["weights_dtype"] == "float16"
+    # the agents a report shipped, evaluated from the report folder (as on a split of one's own): the same rows
+    shipped = make_report([out], tmp_path / "shipped", command="pytest", save_policies=False)
+    rows = {a["label"]: a for a in data["agents"]}
+    assert [a["label"] for a in shipped["agents"]] == ["ssac seed 1", "ssac seed 2"]
+    for agent in shipped["agents"]:
+        for key in ("success_rate", "unsolved_frequency", "unsolved_flows", "mean_loss_diff_pct"):
+            assert agent[key] == rows[agent["label"]][key], key
+        assert agent["train_frames"] is None and agent["path"].endswith(".pt")
+    assert "fig4_training_return.png" not in shipped["figures"]
+    assert shipped["baselines"][-1]["success_rate"] == ensemble["success_rate"]
     # the ensemble with ranked validation: as safe, and said so in its row; a bad mode is refused before any work
     ranked = make_report(
         [runs], tmp_path / "ranked", command="pytest", save_policies=False, ensemble_validation="ranked"
@@ -89,3 +99,5 @@ def test_report_for_two_seeds_and_plain_sac(tmp_path):
     with pytest.raises(InputError, match="ensemble_validation.*'some'"):
         make_report([runs], tmp_path / "never", command="pytest", ensemble_validation="some")
     assert not (tmp_path / "never").exists()
+    with pytest.raises(FileNotFoundError, match="no policy.pt in it or below it and no saved policies"):
+        make_report([tmp_path / "shipped"], tmp_path / "never", command="pytest")

@@ -44,5 +44,5 @@ greedy_objective: critics  # critics: the reward critics' value | dc: the DC mod
                            #   observations; gridrl.envs.features.DCObjective) | critics_dc: both; SSAC's cost
                            #   critic weighs in as above
 greedy_dc_margin: 0.95     # x each monitored element's limit
-greedy_dc_freq_margin: 0.8 # x env.freq_tolerance_hz (null: no frequency term, as the ieee118 agents of 4103d89)
+greedy_dc_freq_margin: 0.8 # x env.freq_tolerance_hz (null: no frequency term, as in session 10 at 4103d89)
 greedy_dc_penalty: 100.0

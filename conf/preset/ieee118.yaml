@@ -13,7 +13,9 @@
 # reward critics (algo.greedy_objective=dc; SSAC's cost critic weighs in): the probe's seeds 10 / 22 at
 # 17,024 steps 0.479 -> 0.904 / 0.564 -> 0.926 of the optimum's loss reduction (on the critics 0.479, kept
 # nothing; on both 0.739 for seed 22); see the README. The budget leaves about a minute for it: 20 in all.
-# Uniform draws behind the actor's in the DC screen (algo.screen_uniform): 2 and 6 training overflows.
+# The DC objective's frequency term (algo.greedy_dc_freq_margin, 0.8 of the tolerance) keeps the loss
+# reduction's surplus from pushing delta f past 0.02 Hz: the five seeds 100 % and 0.91-0.92 (session 11).
+# Uniform draws behind the actor's in the DC screen (algo.screen_uniform): 2-6 training overflows per run.
 network_hidden: [256, 256]
 algo:
   critic_features: dc

@@ -56,18 +56,23 @@ AGENT_FIELDS = (
 
 
 def find_runs(paths: list[str | Path]) -> list[Path]:
-    """Run folders (holding ``policy.pt``) under each path: a run itself or a Hydra multirun folder."""
+    """What ``make_report`` evaluates under each path: a training run folder (holding ``policy.pt``), a Hydra
+    multirun folder of them, or saved policies (a ``.pt`` file, a folder of them, or a report folder with its
+    ``policies/``: the agents a report shipped, evaluated on another split; no training figures then)."""
     runs: list[Path] = []
     for path in map(Path, paths):
-        if (path / "policy.pt").is_file():
+        if (path / "policy.pt").is_file() or (path.is_file() and path.suffix == ".pt"):
             runs.append(path)
         elif path.is_dir():
-            found = sorted(p.parent for p in path.rglob("policy.pt"))
+            found = sorted(p.parent for p in path.rglob("policy.pt")) or sorted(path.glob("*.pt"))
+            found = found or sorted((path / "policies").glob("*.pt"))
             if not found:
-                raise FileNotFoundError(f"{path}: no policy.pt in it or below it (expected training run folders)")
+                raise FileNotFoundError(
+                    f"{path}: no policy.pt in it or below it and no saved policies (*.pt, policies/*.pt) in it"
+                )
             runs.extend(found)
         else:
-            raise FileNotFoundError(f"{path}: not a run folder or a multirun folder")
+            raise FileNotFoundError(f"{path}: not a run folder, a multirun folder or a saved policy (.pt)")
     return runs
 
 
@@ -218,19 +223,20 @@ def _figures(
     import matplotlib.pyplot as plt
 
     names = []
-    fig, ax = plt.subplots(figsize=(6, 3.5))
-    for algo, entry in curves.items():
-        mean, std = entry["returns"].mean(0), entry["returns"].std(0)
-        ax.plot(entry["frames"], mean, label=f"{algo} (mean of {entry['returns'].shape[0]} seeds)")
-        ax.fill_between(entry["frames"], mean - 3 * std, mean + 3 * std, alpha=0.25)
-    (
-        ax.set_xlabel("env steps"),
-        ax.set_ylabel("evaluation return"),
-        ax.set_title("Fig. 4: return during training (mean, 3 sigma)"),
-    )
-    ax.axhline(0.0, color="k", lw=0.5), ax.legend(fontsize=8)
-    fig.tight_layout(), fig.savefig(out_dir / "fig4_training_return.png", dpi=120), plt.close(fig)
-    names.append("fig4_training_return.png")
+    if curves:  # none for saved policies (no progress.csv): Fig. 4 is left out
+        fig, ax = plt.subplots(figsize=(6, 3.5))
+        for algo, entry in curves.items():
+            mean, std = entry["returns"].mean(0), entry["returns"].std(0)
+            ax.plot(entry["frames"], mean, label=f"{algo} (mean of {entry['returns'].shape[0]} seeds)")
+            ax.fill_between(entry["frames"], mean - 3 * std, mean + 3 * std, alpha=0.25)
+        (
+            ax.set_xlabel("env steps"),
+            ax.set_ylabel("evaluation return"),
+            ax.set_title("Fig. 4: return during training (mean, 3 sigma)"),
+        )
+        ax.axhline(0.0, color="k", lw=0.5), ax.legend(fontsize=8)
+        fig.tight_layout(), fig.savefig(out_dir / "fig4_training_return.png", dpi=120), plt.close(fig)
+        names.append("fig4_training_return.png")
 
     fig, ax = plt.subplots(figsize=(6, 3.5))
     colors = plt.cm.tab20(np.linspace(0, 1, max(len(agents), 1)))
@@ -277,7 +283,8 @@ def make_report(
     policy_dtype: str = "float32",
     ensemble_validation: str = "all",
 ) -> dict:
-    """Evaluate every run under ``run_paths`` on its test split and write the report into ``out_dir``.
+    """Evaluate every run under ``run_paths`` (``find_runs``: training runs or saved policies) on its test split
+    and write the report into ``out_dir``.
 
     All runs must share one grid and one test split (the first run's config defines it, or
     ``dataset_path``: a dataset from ``make_dataset`` whose test split is used instead). With
