@@ -49,7 +49,7 @@ def test_predicted_consequences_match_the_ac_power_flow(ieee118, scale):
     assert ((out[:, :-1] > 0).any(1) == (loading > 1.0).any(1)).mean() >= 0.95
     assert np.corrcoef(100.0 * out[:, -1], loss_change)[0, 1] > 0.99
     # the frequency after the action: what is left of the imbalance plus the loss change, over droop and damping
-    freq = features.frequency_dev_hz(td["observation"], act).double().numpy()
+    freq = features.predict(td["observation"], act)[2].double().numpy()
     freq_ac = after["freq_dev_hz"].reshape(-1).double().numpy()
     assert np.abs(freq - freq_ac).mean() < 0.1 * 0.02 and np.corrcoef(freq, freq_ac)[0, 1] > 0.99  # Hz
 
@@ -80,7 +80,7 @@ def test_dc_objective_is_the_loss_change_and_the_loading_penalty_and_steers_the_
     features = ActionConsequences(problem, "benchmark_residual")
     objective = DCObjective(features, e2=100.0, margin=0.95, penalty=100.0, freq_tolerance_hz=0.02, freq_margin=0.8)
     action = torch.rand(n, grid.n_plant) * 2.0 - 1.0
-    out, freq = features(obs, action), features.frequency_dev_hz(obs, action)
+    out, freq = features(obs, action), features.predict(obs, action)[2]
     excess = torch.cat([out[:, :-1] + 1.0 - 0.95, freq.abs().unsqueeze(-1) / 0.02 - 0.8], -1)
     by_hand = out[:, -1] + 100.0 * (excess.clamp_min(0.0) ** 2).sum(-1)  # 100 MW / E2 = 1
     assert torch.allclose(objective(obs, action), by_hand)

@@ -151,10 +151,6 @@ class ActionConsequences(nn.Module):
         freq_dev_hz = (move.sum(-1) - loss_change_mw) / self.beta_mw_per_hz
         return self._loading_frac(observation, move), loss_change_mw, freq_dev_hz
 
-    def frequency_dev_hz(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        """(B,) DC-predicted steady-state frequency deviation after the action (``predict``)."""
-        return self.predict(observation, action)[2]
-
     def forward(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         loading, loss_change_mw, _ = self.predict(observation, action)
         return torch.cat([loading - 1.0, loss_change_mw.unsqueeze(-1) / 100.0], dim=-1)
