@@ -188,10 +188,21 @@ class PowerFlowEngine:
         self._branch_kind_pos[self._line_rows] = np.arange(len(self._line_rows))
         self._branch_kind_pos[self._trafo_rows] = np.arange(len(self._trafo_rows))
         self._is_trafo = is_trafo
-        n_br = grid.n_branch
-        # (n_bus, 2 n_branch) incidence of the from then to ends: bus injection = sum of the flows leaving it
-        ends = np.concatenate([grid.branch_from_bus, grid.branch_to_bus])
-        self._bus_incidence = csr_matrix((np.ones(2 * n_br), (ends, np.arange(2 * n_br))), shape=(grid.n_bus, 2 * n_br))
+        # bus injection = sum of the flows leaving the bus: (2 n_bus, 4 n_branch) 0/1 from the sweep's branch results
+        # flattened (position k in the sweep's order: 4k + 0, 1, 2, 3 = P, Q at the from end, P, Q at the to end)
+        # onto the buses' P (rows 0..n_bus-1) and Q (rows n_bus..)
+        k = 4 * np.arange(grid.n_branch)
+        from_bus, to_bus = grid.branch_from_bus[self._sweep_order], grid.branch_to_bus[self._sweep_order]
+        self._injection_of_flows = csr_matrix(
+            (
+                np.ones(4 * grid.n_branch),
+                (
+                    np.concatenate([from_bus, grid.n_bus + from_bus, to_bus, grid.n_bus + to_bus]),
+                    np.concatenate([k, k + 1, k + 2, k + 3]),
+                ),
+            ),
+            shape=(2 * grid.n_bus, 4 * grid.n_branch),
+        )
         self._case_of_sweep_branch = np.argsort(self._sweep_order)  # case row -> position in the sweep's order
         # DC response (dc_warm_start, dc_loss_change_mw): per outage the LU of the reduced susceptance matrix
         # (None for an island without the reference bus) and the branch susceptances; injections onto buses
@@ -423,17 +434,16 @@ class PowerFlowEngine:
         branch = np.asarray(sweep.compute_branch_results())  # (B, n_line + n_trafo, 4), lines then trafos
         gen = np.asarray(sweep.get_gen_results())  # (B, n_gen, 2)
 
-        branch = branch[:, self._case_of_sweep_branch]  # case row order
+        inj = (self._injection_of_flows @ branch.reshape(batch, -1).T).T  # (B, 2 n_bus): P then Q
+        branch = np.take(branch, self._case_of_sweep_branch, axis=1)  # case row order (10x faster than branch[:, idx])
         p_from, q_from = branch[:, :, 0], branch[:, :, 1]
         p_to, q_to = branch[:, :, 2], branch[:, :, 3]
         vm = np.abs(voltages)
         va = np.rad2deg(np.angle(voltages))
         va += self._ref_va_deg - va[:, self._ref_row][:, None]  # the reference bus at its case angle, as MATPOWER
         vm2 = vm * vm
-        inj = self._bus_incidence @ branch.reshape(batch, -1, 2, 2).transpose(2, 1, 0, 3).reshape(-1, batch * 2)
-        inj = inj.reshape(g.n_bus, batch, 2)
-        p_inj = self._shunt_g_mw * vm2 + inj[:, :, 0].T
-        q_inj = -self._shunt_b_mvar * vm2 + inj[:, :, 1].T
+        p_inj = self._shunt_g_mw * vm2 + inj[:, : g.n_bus]
+        q_inj = -self._shunt_b_mvar * vm2 + inj[:, g.n_bus :]
         gen_p = gen[:, :, 0] if gen.size else np.zeros((batch, g.n_gen))
         gen_q = gen[:, :, 1] if gen.size else np.zeros((batch, g.n_gen))
         gen_response = (gen_p - np.where(self._gen_on, inputs.gen_p_mw, 0.0)).sum(axis=1)
