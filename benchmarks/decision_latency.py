@@ -157,7 +157,8 @@ def trained_ensemble(args) -> None:
             line = (
                 f"{report['grid']}: trained ensemble of {len(decider.policies)} ({args.report}), {n} test snapshots, "
                 f"validation {mode!r} on {decider.validation_threads} threads: observation + policies + validation "
-                f"p50 {p50:.2f} / p99 {p99:.2f} ms ({detail}); power flows per decision {np.mean(validated):.2f}; "
+                f"p50 {p50:.2f} / p99 {p99:.2f} ms ({detail}); power flows per decision {np.mean(validated):.2f} "
+                f"({problem.engine.algorithm}); "
                 f"decisions by source {sources}"
             )
             if mode == "all":

@@ -15,6 +15,9 @@ rows (snapshots) in one call on ``n_threads`` OS threads; a single solve is a on
 grids its chord variant (the Jacobian factorised once per row, then reused) is the default: the
 factorisation dominates an iteration there, and the rows it does not bring to the tolerance are solved
 again with the full Newton method, so a row is flagged diverged only where full Newton fails too.
+Where gridrl's plugin is built (``python -m gridrl.powerflow``) the same Newton-Raphson runs with
+a KLU solver that skips refactorising the Jacobian it holds: the rows of a call share their first one
+(one starting state), so each thread factorises it once per call; the numbers are bitwise the same.
 """
 
 from __future__ import annotations
@@ -28,6 +31,7 @@ from scipy.sparse.linalg import splu
 
 from gridrl.grid import Grid
 from gridrl.grid.matpower import BR_R, BS, BUS_TYPE, GS, REF_BUS_TYPE, SHIFT, TAP, VA, VM
+from gridrl.powerflow import native
 
 with warnings.catch_warnings():
     warnings.simplefilter("ignore")
@@ -41,6 +45,8 @@ with warnings.catch_warnings():
 #: 4 factorisations of a small Jacobian).
 CHORD_MIN_BUSES = 1000
 NEWTON_METHODS = ("auto", "full", "chord")
+#: ``algorithm="auto"``: gridrl's plugin where it is built (``gridrl.powerflow.native``), else lightsim2grid's
+ALGORITHMS = ("auto", "NR_KLU", native.ALGORITHM)
 
 
 @dataclass
@@ -131,6 +137,8 @@ class PowerFlowEngine:
             per row; rows that do not reach ``tol`` within ``max_iter`` are solved again with
             ``"full"``) or ``"auto"`` (chord from ``CHORD_MIN_BUSES`` buses on). Both stop at the
             same mismatch tolerance: the states agree to it.
+        algorithm: lightsim2grid's ``"NR_KLU"``, gridrl's ``"gridrl.NR_KLU_shared_factor"`` (the same
+            numbers, fewer factorisations; it must have been built) or ``"auto"`` (the latter where built).
     """
 
     def __init__(
@@ -141,9 +149,18 @@ class PowerFlowEngine:
         max_iter: int = 20,
         primary_response: bool = True,
         newton: str = "auto",
+        algorithm: str = "auto",
     ):
         if newton not in NEWTON_METHODS:
             raise ValueError(f"newton must be one of {list(NEWTON_METHODS)}, got {newton!r}")
+        if algorithm not in ALGORITHMS:
+            raise ValueError(f"algorithm must be one of {list(ALGORITHMS)}, got {algorithm!r}")
+        if algorithm == native.ALGORITHM and not native.load():
+            raise ValueError(
+                f"algorithm {algorithm!r} is not built here ({native.library_path()} missing): "
+                "run python -m gridrl.powerflow"
+            )
+        self.algorithm = (native.ALGORITHM if native.load() else "NR_KLU") if algorithm == "auto" else algorithm
         self.grid = grid
         self.chord = newton == "chord" or (newton == "auto" and grid.n_bus >= CHORD_MIN_BUSES)
         self.n_threads = int(n_threads)
@@ -379,6 +396,8 @@ class PowerFlowEngine:
             sweep = ScenarioSweepCPP(self.model)
             sweep.nb_thread = self.n_threads
             sweep.compute_gen_results = True
+            if self.algorithm != "NR_KLU":
+                sweep.change_algorithm(self.algorithm)
             if key[1]:
                 algo = NR_KLU()
                 algo.set_config(sweep.get_algo_config())
