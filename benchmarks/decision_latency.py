@@ -16,10 +16,12 @@ Peer in the same run: one raw lightsim2grid ``ac_pf`` of the grid.
 post-disturbance states passed in, solved first where
 the split does not store them), p50 / p99 of observation + policies + validation, per
 ``--validation-threads`` and ``--validation`` mode (``all,ranked``: how many decisions and MW of losses
-ranking changes against validating all five).
+ranking changes against validating all five) and ``--algorithms`` (``NR_KLU,gridrl.NR_KLU_shared_factor``: one
+decider per power-flow algorithm, taking turns decision by decision, so that each sees the same minutes of the host).
 """
 
 import argparse
+import copy
 
 import numpy as np
 import torch
@@ -55,6 +57,12 @@ def main() -> None:
     )
     parser.add_argument(
         "--validation", default="all", help="with --report: comma-separated EnsembleDecider validation modes"
+    )
+    parser.add_argument(
+        "--algorithms",
+        default="auto",
+        help="with --report: comma-separated PowerFlowEngine algorithms, their deciders taking turns decision by "
+        "decision (NR_KLU,gridrl.NR_KLU_shared_factor: the native solver against lightsim2grid's in the same minutes)",
     )
     args = parser.parse_args()
     torch.set_num_threads(1)
@@ -121,6 +129,7 @@ def trained_ensemble(args) -> None:
     import json
     from pathlib import Path
 
+    from gridrl.powerflow import PowerFlowEngine
     from gridrl.scenarios.dataset import load_dataset, stored_result
 
     report = json.loads(Path(args.report, "report.json").read_text())
@@ -132,42 +141,63 @@ def trained_ensemble(args) -> None:
         snap = Snapshot.from_mapping(test[i])
         post = stored_result(test[i], "post")  # large grids' splits keep no states: solved here, not timed
         cases.append((snap, post if post is not None else problem.solve(snap.inputs())))
+    problems = {}  # one problem per algorithm, the same grid and starting state
+    for algorithm in args.algorithms.split(","):
+        other = copy.copy(problem)
+        other.engine = PowerFlowEngine(problem.grid, n_threads=problem.engine.n_threads, algorithm=algorithm)
+        other.engine.v_init = problem.engine.v_init.copy()
+        problems[other.engine.algorithm if algorithm == "auto" else algorithm] = other
     threads = [None] if args.validation_threads is None else [int(t) for t in args.validation_threads.split(",")]
     reference = {}  # validation="all"'s decisions, for what the other modes change
     for mode in args.validation.split(","):
         for n_threads in threads:
-            decider = EnsembleDecider.from_report(
-                problem, args.report, fallback="oracle", validation_threads=n_threads, validation=mode
-            )
-            parts = {"observation": [], "policies": [], "validation": []}
-            sources, validated, picks = {}, [], []
+            deciders = {
+                algorithm: EnsembleDecider.from_report(
+                    p, args.report, fallback="oracle", validation_threads=n_threads, validation=mode
+                )
+                for algorithm, p in problems.items()
+            }
+            runs = {
+                algorithm: {"parts": {"observation": [], "policies": [], "validation": []}, "sources": {}}
+                for algorithm in deciders
+            }
+            for run in runs.values():
+                run.update(validated=[], picks=[])
             for i in range(n + 5):
                 snap, post = cases[i % n]
-                d = decider.decide(snap, post=post)
-                if i < 5:
-                    continue
-                for key, values in parts.items():
-                    values.append(d.timings_ms[key])
-                kind = d.source.split()[0]
-                sources[kind] = sources.get(kind, 0) + 1
-                validated.append(sum(bool(c.get("validated")) for c in d.candidates))
-                picks.append((d.source, d.loss_mw))
-            p50, p99 = percentiles(np.sum(list(parts.values()), axis=0))
-            detail = ", ".join(f"{k} p50 {np.percentile(v, 50):.2f}" for k, v in parts.items())
-            line = (
-                f"{report['grid']}: trained ensemble of {len(decider.policies)} ({args.report}), {n} test snapshots, "
-                f"validation {mode!r} on {decider.validation_threads} threads: observation + policies + validation "
-                f"p50 {p50:.2f} / p99 {p99:.2f} ms ({detail}); power flows per decision {np.mean(validated):.2f} "
-                f"({problem.engine.algorithm}); "
-                f"decisions by source {sources}"
-            )
-            if mode == "all":
-                reference.setdefault("picks", picks)
-            elif "picks" in reference:
-                same = sum(a[0] == b[0] for a, b in zip(picks, reference["picks"]))
-                extra = np.mean([b[1] - a[1] for a, b in zip(reference["picks"], picks)])
-                line += f"; same decision as 'all' in {same}/{len(picks)}, {extra:+.3f} MW of losses on average"
-            print(line, flush=True)
+                for algorithm, decider in deciders.items():  # taking turns: the same minutes of the host for each
+                    d = decider.decide(snap, post=post)
+                    if i < 5:
+                        continue
+                    run = runs[algorithm]
+                    for key, values in run["parts"].items():
+                        values.append(d.timings_ms[key])
+                    kind = d.source.split()[0]
+                    run["sources"][kind] = run["sources"].get(kind, 0) + 1
+                    run["validated"].append(sum(bool(c.get("validated")) for c in d.candidates))
+                    run["picks"].append((d.source, d.loss_mw))
+            for algorithm, run in runs.items():
+                decider, parts, picks = deciders[algorithm], run["parts"], run["picks"]
+                p50, p99 = percentiles(np.sum(list(parts.values()), axis=0))
+                detail = ", ".join(f"{k} p50 {np.percentile(v, 50):.2f}" for k, v in parts.items())
+                line = (
+                    f"{report['grid']}: trained ensemble of {len(decider.policies)} ({args.report}), {n} test "
+                    "snapshots, "
+                    f"validation {mode!r} on {decider.validation_threads} threads, {algorithm}: observation + policies "
+                    f"+ validation p50 {p50:.2f} / p99 {p99:.2f} ms ({detail}); power flows per decision "
+                    f"{np.mean(run['validated']):.2f}; decisions by source {run['sources']}"
+                )
+                if mode == "all":
+                    reference.setdefault("picks", picks)
+                if "picks" in reference and picks is not reference["picks"]:
+                    same = [a[0] == b[0] for a, b in zip(picks, reference["picks"])]
+                    gap = max((abs(a[1] - b[1]) for a, b, s in zip(picks, reference["picks"], same) if s), default=0.0)
+                    extra = np.mean([b[1] - a[1] for a, b in zip(reference["picks"], picks)])
+                    line += (
+                        f"; the same decision as the first 'all' in {sum(same)}/{len(picks)} (losses apart by at most "
+                        f"{gap:.1e} MW there), {extra:+.3f} MW of losses on average"
+                    )
+                print(line, flush=True)
 
 
 if __name__ == "__main__":
