@@ -147,6 +147,8 @@ def trained_ensemble(args) -> None:
         other.engine = PowerFlowEngine(problem.grid, n_threads=problem.engine.n_threads, algorithm=algorithm)
         other.engine.v_init = problem.engine.v_init.copy()
         problems[other.engine.algorithm if algorithm == "auto" else algorithm] = other
+        if algorithm == "auto" and other.engine.algorithm == "NR_KLU":
+            print("native solver not built here (python -m gridrl.powerflow): lightsim2grid's NR_KLU", flush=True)
     threads = [None] if args.validation_threads is None else [int(t) for t in args.validation_threads.split(",")]
     reference = {}  # validation="all"'s decisions, for what the other modes change
     for mode in args.validation.split(","):
