@@ -82,6 +82,6 @@ def test_engine_refuses_an_unknown_or_unbuilt_algorithm(monkeypatch, tmp_path):
         PowerFlowEngine(grid, algorithm="NR_SparseLU")
     monkeypatch.setattr(native, "is_loaded", lambda: False)
     monkeypatch.setenv("GRIDRL_CACHE", str(tmp_path))
-    with pytest.raises(ValueError, match=r"not built here .*python -m gridrl.powerflow"):
+    with pytest.raises(ValueError, match=r"not available here .*not built.*python -m gridrl.powerflow"):
         PowerFlowEngine(grid, algorithm=native.ALGORITHM)
     assert PowerFlowEngine(grid).algorithm == "NR_KLU"  # "auto" without the plugin: lightsim2grid's own

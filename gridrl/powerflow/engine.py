@@ -157,8 +157,8 @@ class PowerFlowEngine:
             raise ValueError(f"algorithm must be one of {list(ALGORITHMS)}, got {algorithm!r}")
         if algorithm == native.ALGORITHM and not native.load():
             raise ValueError(
-                f"algorithm {algorithm!r} is not built here ({native.library_path()} missing): "
-                "run python -m gridrl.powerflow"
+                f"algorithm {algorithm!r} is not available here ({native.library_path()} not built, or refused "
+                "by lightsim2grid): run python -m gridrl.powerflow"
             )
         self.algorithm = (native.ALGORITHM if native.load() else "NR_KLU") if algorithm == "auto" else algorithm
         self.grid = grid
