@@ -86,6 +86,8 @@ def test_greedy_improvement_kept_when_validated_undone_when_not_and_never_repeat
     assert greedy["validation_loss_mw_after"] < greedy["validation_loss_mw_before"]
     improved = policy_weights(run)
     assert any(not torch.equal(before[k], improved[k]) for k in before)
+    kept = torch.load(run / "policy_before_greedy.pt", weights_only=True)["actor"]  # the policy as trained
+    assert kept.keys() == before.keys() and all(torch.equal(before[k], kept[k]) for k in before)
     state = read_checkpoint(run / "checkpoint.pt")
     assert state["progress"]["greedy"] == greedy and state["progress"]["frames"] == 1024
 

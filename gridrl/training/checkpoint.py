@@ -14,6 +14,8 @@ from gridrl.errors import InputError
 
 CHECKPOINT = "checkpoint.pt"
 POLICY_FILE = "policy.pt"
+#: the policy as trained, kept beside ``POLICY_FILE`` when the final greedy step (``algo.greedy_updates``) changes it
+POLICY_BEFORE_GREEDY_FILE = "policy_before_greedy.pt"
 
 
 class CheckpointError(InputError):

@@ -37,6 +37,7 @@ from gridrl.training.builders import (
 )
 from gridrl.training.checkpoint import (
     CHECKPOINT,
+    POLICY_BEFORE_GREEDY_FILE,
     POLICY_FILE,
     CheckpointError,
     CheckpointMismatchError,
@@ -555,6 +556,7 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
                 break
     bar.close()
     if int(cfg.algo.get("greedy_updates") or 0) > 0 and progress.greedy is None:
+        save_policy(run_dir / POLICY_BEFORE_GREEDY_FILE, setup.learner.policy, setup.meta, setup.config)
         progress.greedy = greedy_improvement(cfg, setup, model)
         checkpoint(run_dir, setup, progress, collector)
     collector.shutdown()
