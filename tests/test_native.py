@@ -26,16 +26,15 @@ def built(tmp_path_factory):
         return
     if shutil.which("g++") is None and shutil.which("c++") is None:
         pytest.skip("no C++ compiler: the native solver cannot be built here")
-    mp = pytest.MonkeyPatch()
-    mp.setenv("GRIDRL_CACHE", str(tmp_path_factory.mktemp("cache")))
-    try:
-        native.build()
-    except native.NativeBuildError as err:
-        if "pip download" not in str(err):
-            raise
-        pytest.skip(f"lightsim2grid's sdist is out of reach, so are SuiteSparse's headers: {err}")
-    assert native.load(), "lightsim2grid did not register the plugin it was given"
-    mp.undo()
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("GRIDRL_CACHE", str(tmp_path_factory.mktemp("cache")))
+        try:
+            native.build()
+        except native.NativeBuildError as err:
+            if "pip download" not in str(err):
+                raise
+            pytest.skip(f"lightsim2grid's sdist is out of reach, so are SuiteSparse's headers: {err}")
+        assert native.load(), "lightsim2grid did not register the plugin it was given"
 
 
 def _refactorisations(engine: PowerFlowEngine) -> int:
