@@ -141,14 +141,19 @@ def trained_ensemble(args) -> None:
         snap = Snapshot.from_mapping(test[i])
         post = stored_result(test[i], "post")  # large grids' splits keep no states: solved here, not timed
         cases.append((snap, post if post is not None else problem.solve(snap.inputs())))
-    problems = {}  # one problem per algorithm, the same grid and starting state
+    problems = {}  # per algorithm: the problem itself for the one its engine took, else a copy with its own engine
     for algorithm in args.algorithms.split(","):
-        other = copy.copy(problem)
-        other.engine = PowerFlowEngine(problem.grid, n_threads=problem.engine.n_threads, algorithm=algorithm)
-        other.engine.v_init = problem.engine.v_init.copy()
-        problems[other.engine.algorithm if algorithm == "auto" else algorithm] = other
-        if algorithm == "auto" and other.engine.algorithm == "NR_KLU":
+        name = problem.engine.algorithm if algorithm == "auto" else algorithm
+        if algorithm == "auto" and name == "NR_KLU":
             print("native solver not built here (python -m gridrl.powerflow): lightsim2grid's NR_KLU", flush=True)
+        if name in problems:
+            continue
+        other = problem
+        if name != problem.engine.algorithm:
+            other = copy.copy(problem)
+            other.engine = PowerFlowEngine(problem.grid, n_threads=problem.engine.n_threads, algorithm=name)
+            other.engine.v_init = problem.engine.v_init.copy()
+        problems[name] = other
     threads = [None] if args.validation_threads is None else [int(t) for t in args.validation_threads.split(",")]
     reference = {}  # validation="all"'s decisions, for what the other modes change
     for mode in args.validation.split(","):
