@@ -25,6 +25,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
+from gridrl.envs.action_modes import ACTION_MODES, DEFAULT_ACTION_MODE
 from gridrl.grid import Grid, GridConfigError, load_grid
 from gridrl.powerflow import PowerFlowInputs, PowerFlowResult
 from gridrl.scenarios.dataset import RESULT_FIELDS, STATE_FIELDS, grid_fingerprint, result_from_arrays
@@ -93,9 +94,6 @@ def observation_vector(
         ],
         axis=1,
     )
-
-
-ACTION_MODES = ("reserve_share", "benchmark_residual")
 
 
 def apply_redispatch(
@@ -190,8 +188,10 @@ class FrequencyControlEnv(EnvBase):
         freq_tolerance_hz: |delta f| counted as recovered.
         sequential: draw dataset snapshots in order (for evaluation) instead of at random.
         n_threads: power-flow threads.
-        action_mode: ``"reserve_share"`` (eq. 18) or ``"benchmark_residual"`` (eq. 18, then the
-            proportional benchmark covers what is left of the imbalance); see ``apply_redispatch``.
+        action_mode: ``"benchmark_residual"`` (the default, as in training: eq. 18, then the proportional
+            benchmark covers what is left of the imbalance) or ``"reserve_share"`` (eq. 18 alone); see
+            ``apply_redispatch``. A policy acts correctly only in the mode it was trained in
+            (``gridrl.envs.check_action_mode``).
     """
 
     def __init__(
@@ -206,7 +206,7 @@ class FrequencyControlEnv(EnvBase):
         seed: int | None = None,
         problem: ControlProblem | None = None,
         device: Any = "cpu",
-        action_mode: str = "reserve_share",
+        action_mode: str = DEFAULT_ACTION_MODE,
     ):
         super().__init__(batch_size=torch.Size(batch_size), device=device)
         if action_mode not in ACTION_MODES:

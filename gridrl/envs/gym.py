@@ -7,6 +7,7 @@ import numpy as np
 import torch
 from gymnasium import spaces
 
+from gridrl.envs.action_modes import check_action_mode
 from gridrl.envs.frequency_env import PHYSICAL_VECTOR_KEYS, FrequencyControlEnv
 from gridrl.envs.transforms import make_env
 
@@ -34,7 +35,8 @@ class GymFrequencyControlEnv(gymnasium.Env):
     """A single (unbatched) ``FrequencyControlEnv`` with its reward and cost, as a gymnasium env.
 
     ``info`` after reset and every step carries ``INFO_KEYS`` (arrays in the case's row order;
-    scalars as Python numbers; ``cost`` is 0 after reset).
+    scalars as Python numbers; ``cost`` is 0 after reset). ``action_mode`` defaults to training's
+    (``benchmark_residual``); ``gridrl.deploy.make_env_for(policy_file)`` makes the env a trained policy needs.
     """
 
     metadata = {"render_modes": []}
@@ -56,6 +58,16 @@ class GymFrequencyControlEnv(gymnasium.Env):
         self.observation_space = spaces.Box(-np.inf, np.inf, shape=(n_obs,), dtype=np.float32)
         self.action_space = spaces.Box(-1.0, 1.0, shape=(self._base.n_actions,), dtype=np.float32)
         self._td = None
+
+    @property
+    def action_mode(self) -> str:
+        """How an action becomes setpoints (``gridrl.envs.ACTION_MODES``)."""
+        return self._base.action_mode
+
+    def check_policy(self, policy) -> None:
+        """Refuse a policy (with a ``meta`` dict, as ``gridrl.deploy.load_policy`` gives) trained in another action
+        mode than this env's: ``ActionModeMismatchError`` names both."""
+        check_action_mode(policy, self.action_mode, where="this gymnasium env")
 
     @staticmethod
     def _info(td, cost: float) -> dict:

@@ -10,7 +10,7 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from gridrl.envs import FrequencyControlEnv, make_env
+from gridrl.envs import DEFAULT_ACTION_MODE, FrequencyControlEnv, check_action_mode, make_env
 
 
 def hardware() -> str:
@@ -59,6 +59,8 @@ def evaluate_policy(
     flows, ``mean_return``, mean losses and eq. 23's loss difference against the benchmark) and
     per-snapshot arrays under ``"per_snapshot"``.
     """
+    action_mode = env_cfg.get("action_mode", DEFAULT_ACTION_MODE)
+    check_action_mode(policy, action_mode, where="env.action_mode")
     n = split.batch_size[0] if max_snapshots is None else min(max_snapshots, split.batch_size[0])
     batch = min(batch_size, n)
     base = FrequencyControlEnv(
@@ -69,7 +71,7 @@ def evaluate_policy(
         freq_tolerance_hz=float(env_cfg.freq_tolerance_hz),
         sequential=True,
         problem=problem,
-        action_mode=env_cfg.get("action_mode", "reserve_share"),
+        action_mode=action_mode,
     )
     env = make_env(base, reward=dict(env_cfg.reward))
     per = {
