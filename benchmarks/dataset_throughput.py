@@ -36,6 +36,7 @@ import numpy as np  # noqa: E402
 
 from gridrl.grid import available_grids, load_grid  # noqa: E402
 from gridrl.grid.overlay import bundled_overlay  # noqa: E402
+from gridrl.powerflow import auto_algorithm  # noqa: E402
 from gridrl.scenarios.dataset import ORACLE_PRESETS, DatasetConfig, chunk_plan, make_dataset  # noqa: E402
 from gridrl.scenarios.problem import ControlProblem  # noqa: E402
 from gridrl.scenarios.sampler import SnapshotSampler  # noqa: E402
@@ -120,7 +121,10 @@ def main(argv: list[str] | None = None) -> int:
     workers = [int(w) for w in _csv(args.workers)]
     if not workers or min(workers) <= 0 or (args.n is not None and args.n <= 0):
         ap.error("--n and every --workers entry must be positive")
-    print(f"workers {workers}, chunk size {args.chunk_size}, {os.cpu_count()} CPUs, load average {_load()}")
+    print(
+        f"workers {workers}, chunk size {args.chunk_size}, {os.cpu_count()} CPUs, load average {_load()}, "
+        f"power-flow solver {auto_algorithm()}"
+    )
 
     rows = []
     with tempfile.TemporaryDirectory(prefix="dataset_throughput_") as scratch_dir:

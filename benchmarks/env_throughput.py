@@ -16,6 +16,7 @@ import torch
 
 from gridrl.envs import FrequencyControlEnv, make_env
 from gridrl.grid import load_grid
+from gridrl.powerflow import auto_algorithm
 from gridrl.scenarios.dataset import DatasetConfig, make_dataset
 from gridrl.scenarios.problem import ControlProblem
 
@@ -60,7 +61,7 @@ def main() -> None:
     parser.add_argument("--batches", default="1,64,256")
     args = parser.parse_args()
     torch.set_num_threads(1)
-    print(f"power-flow threads: {args.threads}; torch threads: 1")
+    print(f"power-flow threads: {args.threads}; torch threads: 1; power-flow solver: {auto_algorithm()}")
     print("| grid | batch | env steps/s | raw ac_pf/s | raw sweep pf/s (batch) | env / raw sweep | overhead ms/step |")
     print("|---|---|---|---|---|---|---|")
     for name in args.grids.split(","):

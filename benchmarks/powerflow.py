@@ -35,7 +35,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from gridrl.grid import available_grids, build_grid, load_grid  # noqa: E402
-from gridrl.powerflow import PowerFlowEngine  # noqa: E402
+from gridrl.powerflow import PowerFlowEngine, auto_algorithm  # noqa: E402
 
 with warnings.catch_warnings():
     warnings.simplefilter("ignore")
@@ -223,7 +223,7 @@ def main(argv=None) -> None:
     t0 = time.perf_counter()
     print(
         f"lightsim2grid {lightsim2grid.__version__}, numpy {np.__version__}, Python {platform.python_version()}, "
-        f"{os.cpu_count()} CPUs"
+        f"{os.cpu_count()} CPUs; the adapter's power-flow solver: {auto_algorithm()}"
     )
     all_rows, notes = [], []
     for name in [g.strip() for g in args.grids.split(",") if g.strip()]:

@@ -3,6 +3,8 @@
 defaults:
   - grid: ieee39
   - algo: ssac
+  - optional exploration: ${algo}  # conf/exploration/<algo>.yaml: SSAC's DC screen, SAC's none; exploration=dc|none
+  - optional greedy: ${grid}       # conf/greedy/<grid>.yaml (none where there is none); greedy=none|critics|dc|critics_dc
   - env: default
   - collector: default
   - buffer: default
@@ -36,9 +38,7 @@ bc:                       # beyond the paper: a behaviour-cloning warm start of 
   lr: 1.0e-3
   critic_warmup_updates: 1000  # the first updates train the critics only, on the cloned policy's experience
   weight: 100.0           # then every actor update adds weight x the squared distance of its actions to a batch
-                          #   of the labels (TD3+BC's term; 0: the warm start alone). The distance is about 1e-3
-                          #   per action where the actor's Q term is O(1): with weight 1, ieee118 seed 8 left the
-                          #   labels' support right after the critic warm-up (success 0.97 -> 0.38), with 100 not
+                          #   of the labels (TD3+BC's term; 0: the warm start alone)
 
 hydra:
   searchpath:             # the bundled grid overlays ship inside the package

@@ -11,7 +11,7 @@ import pytest
 from hydra import compose, initialize_config_dir
 
 from gridrl.scenarios.dataset import DatasetConfig, DatasetConfigError
-from gridrl.training.config import ConfigError, validate_config
+from gridrl.training.config import ConfigError, complete_config, validate_config
 from tests.conftest import CONF, train_cfg
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -27,24 +27,24 @@ TRAIN_CONFIGS = [  # override, what the message must say
     ("optim.lr=fast", r"optim.lr='fast': must be a finite number > 0"),
     ("optim.lr=-0.001", r"optim.lr=-0.001: must be a finite number > 0"),
     ("optim.lr_end=nan", r"optim.lr_end=nan: must be a finite number > 0 or null"),
-    ("algo.greedy_updates=-1", r"algo.greedy_updates=-1: must be an integer >= 0"),
-    ("algo.greedy_lr=0", r"algo.greedy_lr=0: must be a finite number > 0"),
-    ("algo.greedy_cost_weight=-1", r"algo.greedy_cost_weight=-1: must be a finite number >= 0"),
-    ("algo.greedy_objective=exact", r"algo.greedy_objective='exact': must be one of \['critics', 'dc', 'critics_dc'\]"),
-    ("algo.greedy_dc_margin=0", r"algo.greedy_dc_margin=0: must be a finite number > 0"),
-    ("algo.greedy_dc_freq_margin=-0.5", r"algo.greedy_dc_freq_margin=-0.5: must be a finite number > 0 or null"),
-    ("algo.greedy_dc_penalty=-1", r"algo.greedy_dc_penalty=-1: must be a finite number >= 0"),
+    ("greedy=critics greedy.updates=0", r"greedy.updates=0: must be an integer >= 1"),
+    ("greedy=critics greedy.lr=0", r"greedy.lr=0: must be a finite number > 0"),
+    ("greedy=critics greedy.cost_weight=-1", r"greedy.cost_weight=-1: must be a finite number >= 0"),
+    ("greedy.objective=exact", r"greedy.objective='exact': must be one of \['none', 'critics', 'dc', 'critics_dc'\]"),
+    ("greedy=dc greedy.dc_margin=0", r"greedy.dc_margin=0: must be a finite number > 0"),
+    ("greedy=dc greedy.dc_freq_margin=-0.5", r"greedy.dc_freq_margin=-0.5: must be a finite number > 0 or null"),
+    ("greedy=dc greedy.dc_penalty=-1", r"greedy.dc_penalty=-1: must be a finite number >= 0"),
     (
-        "algo.greedy_objective=dc algo.observation_projection=16",
-        r"algo.greedy_objective='dc': the DC model reads raw observations, but algo.observation_projection=16",
+        "greedy=dc algo.observation_projection=16",
+        r"greedy.objective='dc': the DC model reads raw observations, but algo.observation_projection=16",
     ),
-    ("algo.safe_exploration=shield", r"algo.safe_exploration='shield': must be one of \['none', 'dc'\]"),
-    ("algo.screen_candidates=0", r"algo.screen_candidates=0: must be an integer >= 1"),
-    ("algo.screen_margin=1.2", r"algo.screen_margin=1.2: must be a finite number > 0 and <= 1"),
-    ("algo.screen_teach_loading=0.9", r"algo.screen_teach_loading=0.9: must be a finite number >= 1 or null"),
+    ("exploration.name=shield", r"exploration.name='shield': must be one of \['none', 'dc'\]"),
+    ("exploration.candidates=0", r"exploration.candidates=0: must be an integer >= 1"),
+    ("exploration.margin=1.2", r"exploration.margin=1.2: must be a finite number > 0 and <= 1"),
+    ("exploration.teach_loading=0.9", r"exploration.teach_loading=0.9: must be a finite number >= 1 or null"),
     (
-        "algo.safe_exploration=dc env.max_steps=3",
-        r"algo.screen_teach_loading=1.03: the rejected draws' transitions need one-step episodes \(env.max_steps=3\)",
+        "exploration=dc env.max_steps=3",
+        r"exploration.teach_loading=1.03: the rejected draws' transitions need one-step episodes \(env.max_steps=3\)",
     ),
     ("algo.lagrange_lr=x", r"algo.lagrange_lr='x': must be a finite number > 0 or null"),
     ("algo.cost_limit=-1", r"algo.cost_limit=-1: must be a finite number >= 0"),
@@ -124,6 +124,17 @@ def test_recipe_prints_one_line_and_does_no_work(tmp_path, script, override, mes
 
 def test_every_default_config_passes_validation(tmp_path):
     with initialize_config_dir(config_dir=CONF, version_base=None):
-        for overrides in ([], ["algo=sac"], ["algo=ssac_paper", "optim=paper", "buffer=paper"]):
+        for overrides in (
+            [],
+            ["algo=sac"],
+            ["algo=ssac_paper", "optim=paper", "buffer=paper"],
+            ["grid=ieee118"],
+            ["grid=activsg2000"],
+            ["exploration=none"],
+            ["algo=sac", "exploration=dc"],
+            ["greedy=critics"],
+            ["grid=ieee118", "greedy=critics_dc"],
+        ):
             cfg = compose("train", overrides=overrides + [f"dataset.cache_dir={tmp_path}"])
+            complete_config(cfg)
             validate_config(cfg)

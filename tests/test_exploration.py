@@ -115,7 +115,7 @@ def test_a_screened_run_meets_fewer_overflows_and_stores_what_it_rejected(tmp_pa
     """The same short ieee39 run (256 warm-up steps of 1024) with and without the screen."""
     result = {}
     for mode in ("none", "dc"):
-        cfg = train_cfg(tmp_path, "seed=4", "collector.total_frames=1024", f"algo.safe_exploration={mode}")
+        cfg = train_cfg(tmp_path, "seed=4", "collector.total_frames=1024", f"exploration={mode}")
         result[mode] = train(cfg, tmp_path / mode)
     assert result["dc"]["train_cost_cumulative"] < 0.25 * result["none"]["train_cost_cumulative"]
     assert result["none"]["rejected_transitions"] == 0 and result["dc"]["rejected_transitions"] > 256

@@ -20,6 +20,7 @@ from gridrl.objectives import (
     SACLagrangianLoss,
     discounted_cost_limit,
 )
+from gridrl.training.greedy import greedy_objective
 
 OBS_DIM, ACTION_DIM, BATCH = 6, 3, 32
 SHARED_LOSS_KEYS = ("loss_actor", "loss_qvalue", "loss_alpha", "alpha", "entropy")
@@ -760,13 +761,13 @@ def deterministic_action(actor, td):
 
 
 @pytest.mark.parametrize("cost_weight", [0.0, 2.0])
-def test_greedy_actor_loss_is_the_critics_value_at_the_deterministic_action(cost_weight):
+def test_greedy_objective_is_the_critics_value_at_the_deterministic_action(cost_weight):
     loss, td = make_loss(), make_batch()
     actor = make_actor()
     actor(td.select("observation").copy())  # materialise
     action = deterministic_action(actor, td)
     expected = (-min_qvalue(loss, td, action) + cost_weight * max_cost_qvalue(loss, td, action)).mean()
-    got = loss.greedy_actor_loss(actor, td, cost_weight)
+    got = greedy_objective(loss, actor, td, cost_weight)
     torch.testing.assert_close(got, expected)
     got.backward()  # the actor's parameters get the gradient, the critics none
     assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in actor.parameters())
@@ -784,7 +785,7 @@ def test_greedy_steps_raise_the_critics_value_and_the_cost_weight_lowers_the_cos
         optim = torch.optim.Adam(actor.parameters(), lr=1e-2)
         for _ in range(200):
             optim.zero_grad()
-            loss.greedy_actor_loss(actor, td, weight).backward()
+            greedy_objective(loss, actor, td, weight).backward()
             optim.step()
         action = deterministic_action(actor, td).detach()
         with torch.no_grad():

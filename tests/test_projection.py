@@ -36,7 +36,7 @@ def test_training_on_projected_observations_deploys_on_full_ones(tmp_path):
     assert result["train_frames"] >= 2048 and 0.0 <= result["success_rate"] <= 1.0
     n_obs = observation_size(load_grid("ieee39"))
     checkpoint = read_checkpoint(run / "checkpoint.pt")
-    stored = checkpoint["buffer"]["data"]["observation"]
+    stored = checkpoint["buffer"]["_storage"]["_storage"]["observation"]  # TorchRL's replay-buffer state_dict
     assert stored.shape[1] == 24 and checkpoint["learner"]["projection"]["basis"].shape == (n_obs, 24)
     # the deployed policy reads the full observation through the run's projection
     policy, meta = load_policy(run)
@@ -50,7 +50,7 @@ def test_training_on_projected_observations_deploys_on_full_ones(tmp_path):
 
     # the greedy step trains the layers after the projection on the buffer's projected observations
     before = torch.load(run / "policy.pt", weights_only=True)["actor"]
-    greedy = ("algo.greedy_updates=40", "algo.greedy_lr=3e-4", "algo.greedy_checks=2", "algo.greedy_validation=100")
+    greedy = ("greedy=critics", "greedy.updates=40", "greedy.lr=3e-4", "greedy.checks=2", "greedy.validation=100")
     again = train(train_cfg(tmp_path, "algo.observation_projection=24", *greedy), run)
     assert again["greedy"]["updates"] >= 40 and again["train_frames"] == result["train_frames"]
     after = torch.load(run / "policy.pt", weights_only=True)["actor"]

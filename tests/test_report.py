@@ -43,7 +43,7 @@ def test_report_for_two_seeds_and_plain_sac(tmp_path):
     assert sum(ensemble["decisions_by_source"].values()) == 30
     # the safe agents' policies are saved with the report and build the ensemble in one call
     saved = sorted(p.name for p in (out / "policies").iterdir())
-    assert saved == ["ssac_seed1.onnx", "ssac_seed1.pt", "ssac_seed2.onnx", "ssac_seed2.pt"]
+    assert saved == ["ssac_seed1.pt", "ssac_seed2.pt"]  # no exported copies: export_policy makes them
     from gridrl.deploy import EnsembleDecider
     from gridrl.grid import load_grid
     from gridrl.scenarios.problem import ControlProblem
@@ -53,7 +53,7 @@ def test_report_for_two_seeds_and_plain_sac(tmp_path):
     assert "Table II" in md and "Table III" in md and md.count("| ssac seed") >= 2
     assert f"    python recipes/train.py seed=1 dataset.cache_dir={tmp_path}/cache" in md.splitlines()
     # float16 weights (the large grids' option): the saved files hold float16 matrices, load into the same
-    # rounded float32 numbers, the ONNX copy is smaller and matches them, and each row says what changed
+    # rounded float32 numbers, the files are smaller, and each row says what changed
     import torch
 
     out16 = tmp_path / "report16"
@@ -65,8 +65,8 @@ def test_report_for_two_seeds_and_plain_sac(tmp_path):
         matrices = [k for k, v in saved32["actor"].items() if v.is_floating_point() and v.dim() == 2]
         assert matrices and all(saved16["actor"][k].dtype == torch.float16 for k in matrices)
         assert all(torch.equal(saved16["actor"][k].float(), saved32["actor"][k].half().float()) for k in matrices)
-        assert (out16 / "policies" / f"{name}.onnx").stat().st_size < 0.7 * (
-            out / "policies" / f"{name}.onnx"
+        assert (out16 / "policies" / f"{name}.pt").stat().st_size < 0.7 * (
+            out / "policies" / f"{name}.pt"
         ).stat().st_size
     for row16, row32 in zip(data16["agents"], data["agents"]):
         check = row16["float16_vs_float32"]

@@ -61,13 +61,8 @@ def test_greedy_improvement_kept_when_validated_undone_when_not_and_never_repeat
         return torch.load(run / "policy.pt", weights_only=True)["actor"]
 
     # the paper's exploration: the run these rounds were laid out on (the greedy step does not depend on it)
-    small = (
-        "seed=3",
-        "collector.total_frames=1024",
-        "algo.greedy_validation=100",
-        "algo.greedy_checks=2",
-        "algo.safe_exploration=none",
-    )
+    small = ("seed=3", "collector.total_frames=1024", "exploration=none")
+    rounds = ("greedy.validation=100", "greedy.checks=2")
     run = tmp_path / "run"
     trained = train(_cfg(tmp_path, *small), run)
     assert trained["greedy"] is None
@@ -77,7 +72,7 @@ def test_greedy_improvement_kept_when_validated_undone_when_not_and_never_repeat
     shutil.copytree(run, on_dc)
 
     # a finished run launched again with greedy updates: no more env steps, the improvement only
-    cfg = _cfg(tmp_path, *small, "algo.greedy_updates=40", "algo.greedy_lr=1e-4")
+    cfg = _cfg(tmp_path, *small, "greedy=critics", *rounds, "greedy.updates=40", "greedy.lr=1e-4")
     result = train(cfg, run)
     greedy = result["greedy"]
     assert result["train_frames"] == 1024 and greedy["updates"] == 40 and greedy["cost_weight"] == 1.0
@@ -99,13 +94,13 @@ def test_greedy_improvement_kept_when_validated_undone_when_not_and_never_repeat
 
     # steps far too large fail the validation from the first round, taken four times with the cost weight
     # 1, 4, 16, 64: the policy is left as it was
-    result = train(_cfg(tmp_path, *small, "algo.greedy_updates=20", "algo.greedy_lr=10"), wrecked)
+    result = train(_cfg(tmp_path, *small, "greedy=critics", *rounds, "greedy.updates=20", "greedy.lr=10"), wrecked)
     greedy = result["greedy"]
     assert greedy["updates_kept"] == 0 and greedy["updates"] == 40 and greedy["cost_weight_final"] == 64.0
     assert all(torch.equal(before[k], v) for k, v in policy_weights(wrecked).items())
 
     # the DC model in place of the reward critics: its objective rises, the validation losses fall
-    result = train(_cfg(tmp_path, *small, "algo.greedy_updates=40", "algo.greedy_objective=dc"), on_dc)
+    result = train(_cfg(tmp_path, *small, "greedy=dc", *rounds, "greedy.updates=40"), on_dc)
     greedy = result["greedy"]
     print(greedy)
     assert greedy["objective"] == "dc" and greedy["updates"] >= 40 and greedy["updates_kept"] > 0

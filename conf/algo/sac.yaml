@@ -4,4 +4,3 @@ defaults:
   - _self_
 name: sac
 safe: false
-safe_exploration: none  # the paper's exploration (algo.safe_exploration=dc: the DC screen, as SSAC)

@@ -11,7 +11,6 @@ activation: relu
 normalize_observation: 4096  # standardise observations with statistics of this many reset states (0: off)
 policy_average_decay: 0.998  # evaluate and save a Polyak average of the actor (0: the live actor)
 value_network: true
-safe_exploration: none       # the paper's exploration
 gamma: 0.99
 tau: 0.0002
 alpha: 0.006

@@ -1,10 +1,12 @@
-"""Layer 6 (beside training): decisions for operators' tools from trained agents.
+"""Layer 7: decisions for operators' tools from trained agents.
 
 ``EnsembleDecider.decide(snapshot)`` validates every agent's proposal with one AC power flow and
 falls back to the optimisation oracle (or the benchmark); ``load_policy`` / ``export_policy`` move
-policies out of training runs."""
+policies out of training runs; ``make_env_for(policy_file)`` is the env a policy was trained for."""
 
-from gridrl.deploy.decider import Decision, EnsembleDecider, Snapshot, SnapshotError
+from gridrl.deploy.decider import EnsembleDecider
+from gridrl.deploy.decision import Candidate, Decision
+from gridrl.deploy.environment import make_env_for
 from gridrl.deploy.policy import (
     DeterministicPolicy,
     StackedPolicies,
@@ -18,8 +20,10 @@ from gridrl.deploy.policy import (
     share_onnx_initializers,
     share_projection,
 )
+from gridrl.deploy.snapshot import Snapshot, SnapshotError
 
 __all__ = [
+    "Candidate",
     "Decision",
     "EnsembleDecider",
     "Snapshot",
@@ -30,6 +34,7 @@ __all__ = [
     "export_policy",
     "half_weights",
     "load_policy",
+    "make_env_for",
     "policy_from_state",
     "quantize_policy",
     "read_policy_file",

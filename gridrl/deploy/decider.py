@@ -8,11 +8,13 @@ from __future__ import annotations
 import os
 import time
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
+
+from gridrl.deploy.decision import Candidate, Decision
 
 # check_layout and its error come through gridrl.deploy.policy, so that where they live is decided in one place
 from gridrl.deploy.policy import (
@@ -22,16 +24,13 @@ from gridrl.deploy.policy import (
     check_layout,
     load_policy,
 )
+from gridrl.deploy.snapshot import Snapshot, SnapshotError
 from gridrl.envs import apply_redispatch, observation_size, observation_vector
 from gridrl.envs.frequency_env import ACTION_MODES, production_cost_per_h
-from gridrl.errors import InputError
-from gridrl.grid import Grid
 from gridrl.powerflow import PowerFlowInputs, PowerFlowResult
 from gridrl.scenarios.dataset import grid_fingerprint
 from gridrl.scenarios.oracle import RedispatchOracle
-from gridrl.scenarios.problem import LIMIT_TOLERANCE_MW, ControlProblem, complex_voltage
-
-ARRAY_FIELDS = ("gen_setpoint_mw", "load_p_mw", "load_q_mvar", "hvdc_p_mw")
+from gridrl.scenarios.problem import ControlProblem, complex_voltage
 
 
 def _shared_projections(policies: Sequence) -> list[int | None]:
@@ -55,183 +54,50 @@ def _shared_projections(policies: Sequence) -> list[int | None]:
     return out
 
 
-class SnapshotError(InputError):
-    """A snapshot with a missing field, a wrong shape, type or value (non-finite, outside the unit
-    limits, not a branch row). The message is one line naming the field, the rows and the values."""
+@dataclass(frozen=True)
+class _Validation:
+    """AC power flows of some of the proposals: ``rows`` (indices into the finite proposals) in the order of
+    ``result``, each state's ``feasible``, ``overflow_count`` and ``objective`` (what ranks feasible ones)."""
 
+    rows: np.ndarray
+    result: PowerFlowResult
+    feasible: np.ndarray
+    overflow_count: np.ndarray
+    objective: np.ndarray
 
-def _rows_and_values(value: np.ndarray, rows: np.ndarray) -> str:
-    return f"rows {rows[:10].tolist()} (values {np.round(value[rows[:10]], 6).tolist()})"
-
-
-def _as_array(name: str, value) -> np.ndarray:
-    """A snapshot field as float64: tensors, lists, integer and float arrays convert (losslessly);
-    strings, booleans, complex numbers and objects are refused."""
-    if isinstance(value, torch.Tensor):
-        value = value.detach().cpu().numpy()
-    try:
-        array = np.asarray(value)
-    except (TypeError, ValueError) as err:  # ragged lists
-        raise SnapshotError(f"snapshot.{name} is not a numeric array ({type(value).__name__}: {err})") from None
-    if array.dtype.kind not in "iuf":
-        raise SnapshotError(
-            f"snapshot.{name} has dtype {array.dtype} ({type(value).__name__}); it needs real numbers (float or int)"
+    def followed_by(self, more: _Validation) -> _Validation:
+        """These validations, then ``more``'s."""
+        return _Validation(
+            rows=np.concatenate([self.rows, more.rows]),
+            result=PowerFlowResult.concatenate([self.result, more.result]),
+            feasible=np.concatenate([self.feasible, more.feasible]),
+            overflow_count=np.concatenate([self.overflow_count, more.overflow_count]),
+            objective=np.concatenate([self.objective, more.objective]),
         )
-    return array.astype(np.float64, copy=False)
 
-
-def _as_outage(value) -> int:
-    """branch_outage as an int: an integral number (2 or 2.0, a one-element array or tensor); a bool, a
-    fraction (2.7), a non-finite value or a non-number is refused instead of truncated."""
-    if isinstance(value, torch.Tensor):
-        value = value.detach().cpu().numpy()
-    array = np.asarray(value)
-    if array.size != 1:
-        raise SnapshotError(
-            f"snapshot.branch_outage must be one branch row or -1, got {array.size} values "
-            f"{array.reshape(-1)[:10].tolist()}"
-        )
-    item = array.reshape(-1)[0]
-    if array.dtype.kind == "b":
-        raise SnapshotError(f"snapshot.branch_outage={bool(item)!r} is a bool, not a branch row or -1")
-    if array.dtype.kind in "iu":
-        return int(item)
-    if array.dtype.kind != "f":
-        raise SnapshotError(f"snapshot.branch_outage={item!r} has dtype {array.dtype}, not an integer branch row")
-    if not np.isfinite(item) or item != np.round(item):
-        raise SnapshotError(
-            f"snapshot.branch_outage={float(item)!r} is not an integer branch row (refusing to truncate it)"
-        )
-    return int(item)
-
-
-@dataclass
-class Snapshot:
-    """One post-disturbance operating point, arrays in the case file's row order.
-
-    gen_setpoint_mw: (n_gen,) setpoints before the correction; load_p_mw, load_q_mvar: (n_load,)
-    demand; hvdc_p_mw: (n_hvdc,) what each HVDC infeed still delivers; branch_outage: branch row out
-    of service or -1 (any branch, monitored ones included: they trip too).
-
-    Lists, tensors and integer arrays become float64 arrays and an integral float outage (2.0) an
-    int, on construction; anything lossy or of the wrong type raises ``SnapshotError``. ``validate``
-    checks the values against a grid.
-    """
-
-    gen_setpoint_mw: np.ndarray
-    load_p_mw: np.ndarray
-    load_q_mvar: np.ndarray
-    hvdc_p_mw: np.ndarray
-    branch_outage: int = -1
-
-    def __post_init__(self):
-        self._normalize()
-
-    def _normalize(self) -> None:
-        for name in ARRAY_FIELDS:
-            setattr(self, name, _as_array(name, getattr(self, name)))
-        self.branch_outage = _as_outage(self.branch_outage)
-
-    @classmethod
-    def from_mapping(cls, data: Mapping) -> Snapshot:
-        """From a dict or a dataset row (TensorDict) holding the fields by their names."""
-        get = lambda k: data[k] if k in data.keys() else None  # noqa: E731
-        values = {k: get(k) for k in ("gen_setpoint_mw", "load_p_mw", "load_q_mvar", "hvdc_p_mw")}
-        missing = [k for k, v in values.items() if v is None]
-        if missing:
-            raise SnapshotError(f"snapshot is missing {missing} (has {sorted(map(str, data.keys()))})")
-        outage = get("branch_outage")
-        return cls(**values, branch_outage=-1 if outage is None else outage)
-
-    def validate(self, grid: Grid) -> None:
-        """Refuse (``SnapshotError``) what is not an operating point of ``grid``: a wrong shape, a
-        non-finite value, an in-service unit's setpoint outside [Pmin, Pmax] (``LIMIT_TOLERANCE_MW`` of
-        round-off allowed) or an out-of-service unit's not 0, a branch_outage that is not a branch row
-        or -1. Negative demand is allowed (MATPOWER loads can be negative)."""
-        self._normalize()  # fields may have been replaced since construction
-        expected = {
-            "gen_setpoint_mw": grid.n_gen,
-            "load_p_mw": grid.n_load,
-            "load_q_mvar": grid.n_load,
-            "hvdc_p_mw": len(grid.hvdc),
-        }
-        for name, size in expected.items():
-            value = getattr(self, name)
-            if value.shape != (size,):
-                raise SnapshotError(f"snapshot.{name} has shape {value.shape}, grid {grid.name!r} needs ({size},)")
-            bad = np.flatnonzero(~np.isfinite(value))
-            if len(bad):
-                raise SnapshotError(
-                    f"snapshot.{name} is not finite at {_rows_and_values(value, bad)}; refusing to decide on it"
-                )
-        sp, on = self.gen_setpoint_mw, grid.gen_in_service
-        p_min, p_max = grid.gen_p_min_mw, grid.gen_p_max_mw
-        outside = np.flatnonzero(grid.units_outside_limits(sp))
-        if len(outside):
-            limits = np.c_[p_min[outside[:10]], p_max[outside[:10]]].round(6).tolist()
-            raise SnapshotError(
-                f"snapshot.gen_setpoint_mw is outside [Pmin, Pmax] of grid {grid.name!r} at "
-                f"{_rows_and_values(sp, outside)} (limits {limits}); refusing to decide on it"
+    def candidates(self, agents: np.ndarray, estimate: np.ndarray | None) -> dict[int, Candidate]:
+        """Agent -> ``Candidate`` of every finite proposal (``agents``: the agent of each proposal row;
+        ``estimate``: the ranking's estimate per row, None without one), with its state where it was validated."""
+        validated_at = {row: j for j, row in enumerate(self.rows.tolist())}
+        out = {}
+        for row, agent in enumerate(agents.tolist()):
+            loss_estimate_mw = float(estimate[row]) if estimate is not None else None
+            j = validated_at.get(row)
+            if j is None:
+                out[agent] = Candidate(agent=agent, refused=False, loss_estimate_mw=loss_estimate_mw)
+                continue
+            out[agent] = Candidate(
+                agent=agent,
+                refused=False,
+                validated=True,
+                feasible=bool(self.feasible[j]),
+                converged=bool(self.result.converged[j]),
+                freq_dev_hz=float(self.result.freq_dev_hz[j]),
+                overflow_count=int(self.overflow_count[j]),
+                loss_mw=float(self.result.loss_mw[j]),
+                loss_estimate_mw=loss_estimate_mw,
             )
-        off = np.flatnonzero(~on & (np.abs(sp) > LIMIT_TOLERANCE_MW))
-        if len(off):
-            raise SnapshotError(
-                f"snapshot.gen_setpoint_mw is nonzero for out-of-service units of grid {grid.name!r} "
-                f"at {_rows_and_values(sp, off)}; refusing to decide on it"
-            )
-        if not -1 <= self.branch_outage < grid.n_branch:
-            raise SnapshotError(
-                f"snapshot.branch_outage={self.branch_outage} is not a branch row of {grid.name!r} "
-                f"(0..{grid.n_branch - 1}) or -1"
-            )
-
-    def inputs(self, gen_p_mw: np.ndarray | None = None, shed_mw: np.ndarray | None = None) -> PowerFlowInputs:
-        """Power-flow inputs, one row per setpoint row (default: the snapshot's own setpoints)."""
-        gen = self.gen_setpoint_mw[None] if gen_p_mw is None else np.atleast_2d(gen_p_mw)
-        n = gen.shape[0]
-        load = np.repeat(self.load_p_mw[None], n, axis=0)
-        if shed_mw is not None:
-            load = load - shed_mw
-        return PowerFlowInputs(
-            load_p_mw=load,
-            load_q_mvar=np.repeat(self.load_q_mvar[None], n, axis=0),
-            gen_p_mw=gen,
-            hvdc_p_mw=np.repeat(self.hvdc_p_mw[None], n, axis=0),
-            branch_outage=np.full(n, int(self.branch_outage), dtype=np.int64),
-        )
-
-
-@dataclass
-class Decision:
-    """What to execute and why.
-
-    source: ``"agent <i>"`` (index into the ensemble), ``"oracle"`` or ``"benchmark"``.
-    action: (n_actions,) the chosen agent's action in [-1, 1], None for a fallback.
-    gen_setpoint_mw: (n_gen,) setpoints to dispatch; shed_mw: (n_load,) load to shed.
-    feasible: the validated state converged, has no overflow, |delta f| within tolerance and every unit's
-        setpoint within [Pmin, Pmax] (``ControlProblem.solved``).
-    reason: why a fallback was used, and which agents' proposals were refused unvalidated ("agent 2
-        proposed a non-finite action (NaN at action rows [3])"); '' when an agent's action passed
-        validation and none was refused.
-    candidates: per agent, ``refused`` (its action was not finite: never validated nor executed, with
-        its ``reason``; then converged/feasible are False and freq_dev_hz, overflow_count, loss_mw None),
-        else ``validated`` and, if so, its converged, freq_dev_hz, overflow_count, loss_mw, feasible (None
-        when not: ``validation="ranked"`` validated a better-ranked feasible one), and ``loss_estimate_mw``
-        (the ranking's estimate; None with ``validation="all"``).
-    timings_ms: observation, policies, validation, fallback, total.
-    """
-
-    source: str
-    action: np.ndarray | None
-    gen_setpoint_mw: np.ndarray
-    shed_mw: np.ndarray
-    feasible: bool
-    freq_dev_hz: float
-    overflow_count: int
-    loss_mw: float
-    reason: str = ""
-    candidates: list[dict] = field(default_factory=list)
-    timings_ms: dict[str, float] = field(default_factory=dict)
+        return out
 
 
 VALIDATION_MODES = ("all", "ranked")
@@ -404,12 +270,11 @@ class EnsembleDecider:
 
     def _validate(
         self, post: PowerFlowResult, inputs: PowerFlowInputs, setpoints: np.ndarray, rows: np.ndarray
-    ) -> tuple[PowerFlowResult, np.ndarray, np.ndarray, np.ndarray]:
-        """AC power flows of the proposals ``rows`` on parallel threads: (result, feasible, overflow count,
-        objective), in the order of ``rows``. Warm-started from the snapshot's state, moved by the DC response
-        to the proposals' mean change of injections where the engine takes the chord method (a large grid:
-        ACTIVSg2000 14 -> 9 iterations); on a small grid the DC solve costs more than it saves (ieee118:
-        0.1 ms for 0.6 of a 0.04 ms iteration per row)."""
+    ) -> _Validation:
+        """AC power flows of the proposals ``rows`` on parallel threads. Warm-started from the snapshot's state,
+        moved by the DC response to the proposals' mean change of injections where the engine takes the chord
+        method (a large grid: ACTIVSg2000 14 -> 9 iterations); on a small grid the DC solve costs more than it
+        saves (ieee118: 0.1 ms for 0.6 of a 0.04 ms iteration per row)."""
         part = inputs.rows(rows)
         engine = self.problem.engine
         res = self.problem.solve(
@@ -418,18 +283,21 @@ class EnsembleDecider:
             n_threads=min(len(rows), self.validation_threads),
         )
         ok, count = self._feasible(res, setpoints[rows])
-        return res, ok, count, self._objective(res)
+        return _Validation(rows=rows, result=res, feasible=ok, overflow_count=count, objective=self._objective(res))
 
     def _feasible(self, res: PowerFlowResult, gen_setpoint_mw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """((m,) feasible (``ControlProblem.solved``), (m,) overflow count) of the solved states ``res``."""
         count = self.problem.overflow_count(res)
         ok = self.problem.solved(res, gen_setpoint_mw, count)
         return ok, count
 
     def _objective(self, res: PowerFlowResult) -> np.ndarray:
+        """(m,) what ranks feasible states: their losses (MW) or their production cost (per h)."""
         return res.loss_mw if self.objective == "loss_mw" else production_cost_per_h(self.grid, res.gen_p_mw)
 
     @staticmethod
     def _non_finite(i: int, action: np.ndarray) -> str:
+        """Why agent ``i``'s ``action`` is refused: the rows holding NaN and inf."""
         parts = [
             f"{label} at action rows {np.flatnonzero(mask)[:10].tolist()}"
             for label, mask in (("NaN", np.isnan(action)), ("inf", np.isinf(action)))
@@ -459,21 +327,8 @@ class EnsembleDecider:
         valid = np.array([i for i in range(n) if i not in refused], dtype=np.int64)
         actions = np.clip(raw[valid], -1.0, 1.0)
         m = len(valid)
-        candidates: list[dict] = [
-            {
-                "agent": i,
-                "refused": True,
-                "reason": refused.get(i, ""),
-                "validated": False,
-                "feasible": False,
-                "converged": False,
-                "freq_dev_hz": None,
-                "overflow_count": None,
-                "loss_mw": None,
-            }
-            for i in range(n)
-        ]  # the validated ones are filled in below
-        ok = np.zeros(0, dtype=bool)
+        by_agent = {i: Candidate.refusal(i, reason) for i, reason in refused.items()}
+        checked: _Validation | None = None
         if m:
             setpoints, shed = apply_redispatch(
                 self.problem,
@@ -489,63 +344,32 @@ class EnsembleDecider:
             if self.validation == "ranked" and m > 1:
                 estimate = self._estimate(post, inputs, setpoints)
                 rows = np.argsort(estimate, kind="stable")
-            res, ok, count, score = self._validate(post, inputs, setpoints, rows[:1] if estimate is not None else rows)
-            if estimate is not None and not ok.any():  # the predicted best failed: validate the others too
-                more = self._validate(post, inputs, setpoints, rows[1:])
-                res = PowerFlowResult.concatenate([res, more[0]])
-                ok, count, score = (np.concatenate([a, b]) for a, b in zip((ok, count, score), more[1:]))
-            rows = rows[: len(ok)]  # the validated rows, in the order of res
-            for row in range(m):  # the validated ones are filled in below
-                i = int(valid[row])
-                candidates[i] = {
-                    "agent": i,
-                    "refused": False,
-                    "validated": False,
-                    "feasible": None,
-                    "converged": None,
-                    "freq_dev_hz": None,
-                    "overflow_count": None,
-                    "loss_mw": None,
-                    "loss_estimate_mw": float(estimate[row]) if estimate is not None else None,
-                }
-            for j, row in enumerate(rows.tolist()):
-                candidates[int(valid[row])].update(
-                    validated=True,
-                    feasible=bool(ok[j]),
-                    converged=bool(res.converged[j]),
-                    freq_dev_hz=float(res.freq_dev_hz[j]),
-                    overflow_count=int(count[j]),
-                    loss_mw=float(res.loss_mw[j]),
-                )
+            checked = self._validate(post, inputs, setpoints, rows[:1] if estimate is not None else rows)
+            if estimate is not None and not checked.feasible.any():  # the predicted best failed: validate the rest
+                checked = checked.followed_by(self._validate(post, inputs, setpoints, rows[1:]))
+            by_agent.update(checked.candidates(valid, estimate))
+        candidates = [by_agent[i] for i in range(n)]
         t3 = time.perf_counter()
         timings = {"observation": 1e3 * (t1 - t0), "policies": 1e3 * (t2 - t1), "validation": 1e3 * (t3 - t2)}
-        refusals = "; ".join(refused.values())
-        if ok.any():
-            j = int(np.flatnonzero(ok)[np.argmin(score[ok])])
-            row = int(rows[j])
+        if checked is not None and checked.feasible.any():
+            ok, res = checked.feasible, checked.result
+            j = int(np.flatnonzero(ok)[np.argmin(checked.objective[ok])])
+            row = int(checked.rows[j])
             timings["total"] = 1e3 * (time.perf_counter() - t0)
             return Decision(
-                f"agent {int(valid[row])}",
-                actions[row].astype(np.float32),
-                setpoints[row],
-                shed[row],
-                True,
-                float(res.freq_dev_hz[j]),
-                int(count[j]),
-                float(res.loss_mw[j]),
-                reason=refusals,
+                source=f"agent {int(valid[row])}",
+                action=actions[row].astype(np.float32),
+                gen_setpoint_mw=setpoints[row],
+                shed_mw=shed[row],
+                feasible=True,
+                freq_dev_hz=float(res.freq_dev_hz[j]),
+                overflow_count=int(checked.overflow_count[j]),
+                loss_mw=float(res.loss_mw[j]),
+                reason="; ".join(refused.values()),
                 candidates=candidates,
                 timings_ms=timings,
             )
-
-        def why(c: dict) -> str:
-            if c["refused"]:
-                return c["reason"]
-            if not c["converged"]:
-                return f"agent {c['agent']}: diverged"
-            return f"agent {c['agent']}: {c['overflow_count']} overflow(s), delta f {c['freq_dev_hz']:+.3f} Hz"
-
-        reason = "no agent action passed validation: " + "; ".join(why(c) for c in candidates)
+        reason = "no agent action passed validation: " + "; ".join(c.failure() for c in candidates)
         decision = self._fallback(snap, post, reason)
         decision.candidates = candidates
         timings["fallback"] = 1e3 * (time.perf_counter() - t3)
@@ -554,19 +378,20 @@ class EnsembleDecider:
         return decision
 
     def _fallback(self, snap: Snapshot, post: PowerFlowResult, reason: str) -> Decision:
+        """The oracle's re-dispatch where it is feasible (``fallback="oracle"``), else the proportional
+        benchmark's, with ``reason`` extended by what failed."""
         if self.fallback == "oracle":
             out = self.oracle.solve(snap.inputs(), post)
             if out.feasible:
-                count = int(self.problem.overflow_count(out.result)[0])
                 return Decision(
-                    "oracle",
-                    None,
-                    out.gen_setpoint_mw,
-                    out.shed_mw,
-                    True,
-                    float(out.result.freq_dev_hz[0]),
-                    count,
-                    float(out.loss_mw),
+                    source="oracle",
+                    action=None,
+                    gen_setpoint_mw=out.gen_setpoint_mw,
+                    shed_mw=out.shed_mw,
+                    feasible=True,
+                    freq_dev_hz=float(out.result.freq_dev_hz[0]),
+                    overflow_count=int(self.problem.overflow_count(out.result)[0]),
+                    loss_mw=float(out.loss_mw),
                     reason=reason,
                 )
             reason += f"; oracle: {out.reason}"
@@ -574,13 +399,13 @@ class EnsembleDecider:
         res = self.problem.solve(snap.inputs(setpoint))
         ok, count = self._feasible(res, setpoint)
         return Decision(
-            "benchmark",
-            None,
-            setpoint[0],
-            np.zeros(self.grid.n_load),
-            bool(ok[0]),
-            float(res.freq_dev_hz[0]),
-            int(count[0]),
-            float(res.loss_mw[0]),
+            source="benchmark",
+            action=None,
+            gen_setpoint_mw=setpoint[0],
+            shed_mw=np.zeros(self.grid.n_load),
+            feasible=bool(ok[0]),
+            freq_dev_hz=float(res.freq_dev_hz[0]),
+            overflow_count=int(count[0]),
+            loss_mw=float(res.loss_mw[0]),
             reason=reason + ("" if ok[0] else "; benchmark leaves the case unsolved too"),
         )

@@ -25,7 +25,7 @@ from gridrl.scenarios.problem import ControlProblem
 
 #: ``algo.critic_features`` choices: none (the paper's critics) | dc (``ActionConsequences`` appended)
 CRITIC_FEATURES = ("none", "dc")
-#: ``algo.greedy_objective`` choices: the reward critics | the DC model (``DCObjective``) | both
+#: ``greedy.objective`` choices (besides none): the reward critics | the DC model (``DCObjective``) | both
 GREEDY_OBJECTIVES = ("critics", "dc", "critics_dc")
 
 
@@ -162,7 +162,7 @@ class DCObjective(nn.Module):
     ``penalty`` x the squared excess of every monitored element's predicted loading (flow / limit) over ``margin``
     and of the predicted frequency deviation (|delta f| / ``freq_tolerance_hz``) over ``freq_margin`` (None: no
     frequency term). What the greedy improvement may
-    optimise in place of the reward critics (``algo.greedy_objective``): the DC loss change follows the AC power
+    optimise in place of the reward critics (``greedy.objective``): the DC loss change follows the AC power
     flow's at correlation 0.997 on ieee118, where a critic learns it from noisy samples across eq. 22's cliff. The
     frequency term matters because a re-dispatch that covers the imbalance and lowers losses by x MW leaves a
     surplus of x MW: on ieee118 the loss reductions the DC model finds (40 MW and more) use up the 0.02 Hz."""

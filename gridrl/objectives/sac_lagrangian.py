@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import copy
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
@@ -475,40 +474,25 @@ class SACLagrangianLoss(SACLoss):
             "cost_qvalue": max_cost_qvalue.detach(),
         }
 
-    def greedy_actor_loss(
-        self,
-        actor: TensorDictModule,
-        tensordict: TensorDictBase,
-        cost_weight: float = 0.0,
-        model: Callable[[TensorDictBase, Tensor], Tensor] | None = None,
-        reward_critic: bool = True,
-    ) -> Tensor:
-        r"""Deterministic improvement of ``actor`` on the learned critics (beyond the paper):
-        :math:`\operatorname{mean}_s [-\min_i Q_i(s, \mu(s)) + w \max_j Q_c^j(s, \mu(s))]` with
-        :math:`\mu` the actor's deterministic action (what is evaluated and deployed) and ``cost_weight`` w.
-        No entropy term: the stochastic policy's mean keeps a margin to the critics' maximum that only its
-        exploration noise needs. Critics detached; ``actor`` reads ``tensordict``'s observation (a module
-        with its own parameters, e.g. the Polyak-averaged actor).
-
-        ``model(tensordict, action)``: a differentiable per-sample term (shape ``B``, in reward units, lower is
-        better) added to it, e.g. a network model's loss change and loading penalty; ``reward_critic=False``
-        leaves the reward critics out, so that the model stands in for them."""
-        with set_exploration_type(ExplorationType.DETERMINISTIC):
-            action = actor(tensordict.select(*actor.in_keys, strict=False).copy())[self.tensor_keys.action]
-        loss = torch.zeros(action.shape[:-1], dtype=action.dtype)
-        if reward_critic:
+    def critic_values_at(
+        self, tensordict: TensorDictBase, action: Tensor, reward: bool = True, cost: bool = True
+    ) -> tuple[Tensor | None, Tensor | None]:
+        r"""The critics' verdict on ``action`` in ``tensordict``'s states: per sample
+        :math:`\min_i Q_i(s, a)` (``reward``) and :math:`\max_j Q_c^j(s, a)` (``cost``), None for a part not
+        asked. The critics' parameters are detached, so gradients flow to ``action`` only (an actor improved on
+        the learned critics, e.g. ``gridrl.training.greedy``)."""
+        value = cost_value = None
+        if reward:
             td_q = tensordict.select(*self.qvalue_network.in_keys, strict=False)
             td_q.set(self.tensor_keys.action, action)
             td_q = self._vmap_qnetworkN0(td_q, self.qvalue_network_params.detach())
-            loss = loss - td_q.get(self.tensor_keys.state_action_value).min(0)[0].squeeze(-1)
-        if cost_weight:
+            value = td_q.get(self.tensor_keys.state_action_value).min(0)[0].squeeze(-1)
+        if cost:
             td_qc = tensordict.select(*self.cost_qvalue_network.in_keys, strict=False)
             td_qc.set(self.tensor_keys.action, action)
             td_qc = self._vmap_cost_qnetworkN0(td_qc, self.cost_qvalue_network_params.detach())
-            loss = loss + cost_weight * td_qc.get(self.tensor_keys.state_action_cost_value).max(0)[0].squeeze(-1)
-        if model is not None:
-            loss = loss + model(tensordict, action)
-        return loss.mean()
+            cost_value = td_qc.get(self.tensor_keys.state_action_cost_value).max(0)[0].squeeze(-1)
+        return value, cost_value
 
     def _bootstraps_nothing(self, tensordict: TensorDictBase) -> bool:
         """Whether every transition of ``tensordict`` is terminal (one-step episodes: always), so that its TD(0)

@@ -45,8 +45,13 @@ with warnings.catch_warnings():
 #: 4 factorisations of a small Jacobian).
 CHORD_MIN_BUSES = 1000
 NEWTON_METHODS = ("auto", "full", "chord")
-#: ``algorithm="auto"``: gridrl's plugin where it is built (``gridrl.powerflow.native``), else lightsim2grid's
+#: ``algorithm="auto"``: gridrl's plugin (``gridrl.powerflow.native``, built on first use), else lightsim2grid's
 ALGORITHMS = ("auto", "NR_KLU", native.ALGORITHM)
+
+
+def auto_algorithm() -> str:
+    """What ``algorithm="auto"`` takes here: gridrl's native solver (built on first use), else ``NR_KLU``."""
+    return native.ALGORITHM if native.ensure() else "NR_KLU"
 
 
 @dataclass
@@ -138,7 +143,8 @@ class PowerFlowEngine:
             ``"full"``) or ``"auto"`` (chord from ``CHORD_MIN_BUSES`` buses on). Both stop at the
             same mismatch tolerance: the states agree to it.
         algorithm: lightsim2grid's ``"NR_KLU"``, gridrl's ``"gridrl.NR_KLU_shared_factor"`` (the same
-            numbers, fewer factorisations; it must have been built) or ``"auto"`` (the latter where built).
+            numbers, fewer factorisations; it must have been built) or ``"auto"`` (the latter, built first
+            where it is not and a compiler is present; ``NR_KLU`` where it cannot be or ``GRIDRL_NATIVE=0``).
     """
 
     def __init__(
@@ -160,7 +166,7 @@ class PowerFlowEngine:
                 f"algorithm {algorithm!r} is not available here ({native.library_path()} not built, or refused "
                 "by lightsim2grid): run python -m gridrl.powerflow"
             )
-        self.algorithm = (native.ALGORITHM if native.load() else "NR_KLU") if algorithm == "auto" else algorithm
+        self.algorithm = auto_algorithm() if algorithm == "auto" else algorithm
         self.grid = grid
         self.chord = newton == "chord" or (newton == "auto" and grid.n_bus >= CHORD_MIN_BUSES)
         self.n_threads = int(n_threads)

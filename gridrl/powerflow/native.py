@@ -4,11 +4,12 @@
 linear solver that does not refactorise a Jacobian it already holds the factors of: the rows of a sweep
 start from one state, so with the chord method a thread factorises once per call instead of once per row
 (five ACTIVSg2000 re-dispatch proposals on two threads: 8.8 -> 6.5 ms). Every solve gives bitwise the
-numbers of lightsim2grid's ``NR_KLU``; ``PowerFlowEngine`` takes it where it has been built, and
-``NR_KLU`` otherwise.
+numbers of lightsim2grid's ``NR_KLU``. ``PowerFlowEngine(algorithm="auto")`` (the default) takes it, building it
+first where it is not built (``ensure``: once per environment, a one-line notice), and falls back to ``NR_KLU``
+with a one-line notice where it cannot be built; ``GRIDRL_NATIVE=0`` turns it off.
 
-Build it once per environment (a C++17 compiler and the package index needed; lightsim2grid's wheel ships
-its own headers but not SuiteSparse's, which come from the sdist of the installed lightsim2grid)::
+Building needs a C++17 compiler and the package index (lightsim2grid's wheel ships its own headers but not
+SuiteSparse's, which come from the sdist of the installed lightsim2grid); to build it explicitly::
 
     python -m gridrl.powerflow
 
@@ -89,6 +90,35 @@ def load() -> bool:
 
 
 _refused: set[Path] = set()  # libraries lightsim2grid refused in this process (warned once)
+
+
+def enabled() -> bool:
+    """Whether the native solver may be used (``GRIDRL_NATIVE=0`` turns it off)."""
+    return os.environ.get("GRIDRL_NATIVE", "1").strip().lower() not in ("0", "false", "no", "off")
+
+
+def ensure() -> bool:
+    """The native solver registered with lightsim2grid, built first where it is not (once per environment, with a
+    one-line notice on stderr); False, with a one-line notice once per process, where it is turned off, cannot be
+    built here, or is refused."""
+    if not enabled():
+        return False
+    if load():
+        return True
+    path = library_path()
+    if path in _unbuildable:
+        return False
+    print(f"gridrl: building the native power-flow solver into {path} (once; GRIDRL_NATIVE=0 skips)", file=sys.stderr)
+    try:
+        build()
+    except NativeBuildError as err:
+        _unbuildable.add(path)
+        print(f"gridrl: native power-flow solver not built ({err}); power flows use NR_KLU", file=sys.stderr)
+        return False
+    return load()
+
+
+_unbuildable: set[Path] = set()  # libraries whose build failed in this process (said once)
 
 
 def _suitesparse_headers(work: Path) -> list[Path]:

@@ -299,9 +299,10 @@ def make_collector(
     ("single" only: the workers of the others start new snapshot streams on resume).
     """
     # the policy reads only "observation": no InitTracker or other policy-side transforms to register
+    per_batch = int(collector_cfg.frames_per_batch)
     common = dict(
-        frames_per_batch=int(collector_cfg.frames_per_batch),
-        total_frames=total_frames,
+        frames_per_batch=per_batch,
+        total_frames=-(-total_frames // per_batch) * per_batch,  # whole batches, as the collector collects anyway
         init_random_frames=init_random_frames,
         device="cpu",
     )

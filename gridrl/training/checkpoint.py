@@ -14,7 +14,7 @@ from gridrl.errors import InputError
 
 CHECKPOINT = "checkpoint.pt"
 POLICY_FILE = "policy.pt"
-#: the policy as trained, kept beside ``POLICY_FILE`` when the final greedy step (``algo.greedy_updates``) changes it
+#: the policy as trained, kept beside ``POLICY_FILE`` when the final greedy step (conf/greedy/) changes it
 POLICY_BEFORE_GREEDY_FILE = "policy_before_greedy.pt"
 
 

@@ -6,10 +6,10 @@ import math
 from collections.abc import Mapping
 from pathlib import Path
 
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig, OmegaConf, open_dict
 
+from gridrl.envs.action_modes import ACTION_MODES
 from gridrl.envs.features import CRITIC_FEATURES, GREEDY_OBJECTIVES
-from gridrl.envs.frequency_env import ACTION_MODES
 from gridrl.envs.transforms import C_SYS_KEYS, C_SYS_MARGIN, REWARD_VARIANTS, nominal_c_sys, safe_reward_floor
 from gridrl.errors import InputError
 from gridrl.grid import Grid, build_grid
@@ -67,6 +67,58 @@ def check_choice(cfg, key: str, allowed) -> None:
         raise ConfigError(f"config {key}={OmegaConf.select(cfg, key)!r}: must be one of {list(allowed)}")
 
 
+def complete_config(cfg: DictConfig) -> None:
+    """Give a config composed without an ``exploration`` or ``greedy`` choice (an algo or grid with no file of its
+    own in conf/exploration/ or conf/greedy/) the plain ones: the paper's exploration, no greedy step."""
+    with open_dict(cfg):
+        if OmegaConf.select(cfg, "exploration") is None:
+            cfg.exploration = {"name": "none"}
+        if OmegaConf.select(cfg, "greedy") is None:
+            cfg.greedy = {"objective": "none"}
+
+
+def exploration_name(cfg: DictConfig) -> str:
+    """The run's exploration (``SAFE_EXPLORATION``: none, or dc for the DC screen)."""
+    return str(OmegaConf.select(cfg, "exploration.name") or "none")
+
+
+def validate_exploration(cfg: DictConfig) -> None:
+    """The ``exploration`` group's keys (conf/exploration/)."""
+    check_choice(cfg, "exploration.name", SAFE_EXPLORATION)
+    if cfg.exploration.name != "dc":
+        return
+    check_integer(cfg, "exploration.candidates", low=1)
+    check_integer(cfg, "exploration.uniform", low=0)
+    check_number(cfg, "exploration.margin", low=0, high=1, open_low=True)
+    check_number(cfg, "exploration.teach_loading", low=1, optional=True)
+    if cfg.exploration.teach_loading is not None and cfg.env.max_steps > 1:
+        raise ConfigError(
+            f"config exploration.teach_loading={cfg.exploration.teach_loading}: the rejected draws' transitions "
+            f"need one-step episodes (env.max_steps={cfg.env.max_steps}); set it to null"
+        )
+
+
+def validate_greedy(cfg: DictConfig) -> None:
+    """The ``greedy`` group's keys (conf/greedy/)."""
+    check_choice(cfg, "greedy.objective", ("none", *GREEDY_OBJECTIVES))
+    if cfg.greedy.objective == "none":
+        return
+    check_integer(cfg, "greedy.updates", low=1)
+    check_number(cfg, "greedy.lr", low=0, open_low=True)
+    check_integer(cfg, "greedy.checks", low=1)
+    check_integer(cfg, "greedy.retries", low=0)
+    check_integer(cfg, "greedy.validation", low=1)
+    check_number(cfg, "greedy.cost_weight", low=0)
+    check_number(cfg, "greedy.dc_margin", low=0, open_low=True)
+    check_number(cfg, "greedy.dc_freq_margin", low=0, open_low=True, optional=True)
+    check_number(cfg, "greedy.dc_penalty", low=0)
+    if cfg.greedy.objective != "critics" and (OmegaConf.select(cfg, "algo.observation_projection") or 0) > 0:
+        raise ConfigError(
+            f"config greedy.objective={cfg.greedy.objective!r}: the DC model reads raw observations, but "
+            f"algo.observation_projection={cfg.algo.observation_projection} stores projected ones (use critics)"
+        )
+
+
 def validate_config(cfg: DictConfig) -> None:
     """Refuse values that would only fail later in a run, naming the key (Hydra already refuses
     unknown keys and groups). Raises ``ConfigError``."""
@@ -100,17 +152,7 @@ def validate_config(cfg: DictConfig) -> None:
                 f"algo.observation_projection={cfg.algo.observation_projection} stores projected ones "
                 "(set one of them off)"
             )
-    if OmegaConf.select(cfg, "algo.safe_exploration") is not None:
-        check_choice(cfg, "algo.safe_exploration", SAFE_EXPLORATION)
-        check_integer(cfg, "algo.screen_candidates", low=1)
-        check_integer(cfg, "algo.screen_uniform", low=0)
-        check_number(cfg, "algo.screen_margin", low=0, high=1, open_low=True)
-        check_number(cfg, "algo.screen_teach_loading", low=1, optional=True)
-        if cfg.algo.safe_exploration == "dc" and cfg.algo.screen_teach_loading is not None and cfg.env.max_steps > 1:
-            raise ConfigError(
-                f"config algo.screen_teach_loading={cfg.algo.screen_teach_loading}: the rejected draws' transitions "
-                f"need one-step episodes (env.max_steps={cfg.env.max_steps}); set it to null"
-            )
+    validate_exploration(cfg)
     if cfg.buffer.size < cfg.optim.batch_size:
         raise ConfigError(
             f"config buffer.size={cfg.buffer.size}: smaller than optim.batch_size={cfg.optim.batch_size}, "
@@ -129,21 +171,7 @@ def validate_config(cfg: DictConfig) -> None:
         check_number(cfg, key, low=0, open_low=True)
     check_number(cfg, "optim.lr_end", low=0, open_low=True, optional=True)
     check_number(cfg, "algo.lagrange_lr", low=0, open_low=True, optional=True)
-    check_integer(cfg, "algo.greedy_updates", low=0)
-    check_number(cfg, "algo.greedy_lr", low=0, open_low=True)
-    check_integer(cfg, "algo.greedy_checks", low=1)
-    check_integer(cfg, "algo.greedy_retries", low=0)
-    check_integer(cfg, "algo.greedy_validation", low=1)
-    check_number(cfg, "algo.greedy_cost_weight", low=0)
-    check_choice(cfg, "algo.greedy_objective", GREEDY_OBJECTIVES)
-    check_number(cfg, "algo.greedy_dc_margin", low=0, open_low=True)
-    check_number(cfg, "algo.greedy_dc_freq_margin", low=0, open_low=True, optional=True)
-    check_number(cfg, "algo.greedy_dc_penalty", low=0)
-    if cfg.algo.greedy_objective != "critics" and (OmegaConf.select(cfg, "algo.observation_projection") or 0) > 0:
-        raise ConfigError(
-            f"config algo.greedy_objective={cfg.algo.greedy_objective!r}: the DC model reads raw observations, but "
-            f"algo.observation_projection={cfg.algo.observation_projection} stores projected ones (use critics)"
-        )
+    validate_greedy(cfg)
     check_number(cfg, "algo.gamma", low=0, high=1, open_low=True)
     check_number(cfg, "algo.tau", low=0, high=1, open_low=True)
     check_number(cfg, "algo.policy_average_decay", low=0, high=1, open_high=True)

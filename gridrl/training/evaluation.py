@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import platform
 import time
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -133,3 +134,53 @@ def evaluate_policy(
         "diverged": int((~per["converged"]).sum()),
         "per_snapshot": per,
     }
+
+
+def reduction_share(loss: np.ndarray, bench_loss: np.ndarray, ref_loss: np.ndarray, mask: np.ndarray) -> float:
+    """Loss reduction against the benchmark as a share of the reference's (the optimum or the
+    oracle), summed over ``mask`` (snapshots where both are feasible)."""
+    if not mask.any():
+        return float("nan")
+    ref_gain = (bench_loss - ref_loss)[mask].sum()
+    return float((bench_loss - loss)[mask].sum() / ref_gain) if ref_gain > 0 else float("nan")
+
+
+@dataclass(frozen=True)
+class References:
+    """The test split's reference labels (N,) each: the benchmark's loss, the oracle's feasibility and loss,
+    and the AC-OPF optimum's when the split stores them (else None)."""
+
+    bench_loss: np.ndarray
+    oracle_ok: np.ndarray
+    oracle_loss: np.ndarray
+    optimum_ok: np.ndarray | None
+    optimum_loss: np.ndarray | None
+
+    @classmethod
+    def of(cls, test) -> References | None:
+        """The references ``test`` stores; None for a split without oracle labels."""
+        if "oracle" not in test.keys():
+            return None
+        has_optimum = "optimum" in test.keys()
+        return cls(
+            bench_loss=test["benchmark", "loss_mw"].numpy(),
+            oracle_ok=test["oracle", "feasible"].numpy(),
+            oracle_loss=test["oracle", "loss_mw"].numpy(),
+            optimum_ok=test["optimum", "feasible"].numpy() if has_optimum else None,
+            optimum_loss=test["optimum", "loss_mw"].numpy() if has_optimum else None,
+        )
+
+    @property
+    def has_optimum(self) -> bool:
+        return self.optimum_ok is not None
+
+    def shares(self, loss: np.ndarray, solved: np.ndarray) -> dict:
+        """``optimum_share`` and ``oracle_share`` of a decision maker's per-snapshot losses."""
+        out = {"oracle_share": reduction_share(loss, self.bench_loss, self.oracle_loss, solved & self.oracle_ok)}
+        if self.has_optimum:
+            out["optimum_share"] = reduction_share(loss, self.bench_loss, self.optimum_loss, solved & self.optimum_ok)
+        return out
+
+    def loss_diff_pct(self, loss: np.ndarray, ok: np.ndarray) -> np.ndarray:
+        """Eq. 23 per snapshot: the loss reduction against the benchmark in % of its loss (NaN where not ``ok``)."""
+        return np.where(ok, 100.0 * (self.bench_loss - loss) / self.bench_loss, np.nan)

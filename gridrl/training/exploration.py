@@ -28,7 +28,7 @@ from torchrl.modules import ProbabilisticActor
 
 from gridrl.envs.features import ActionConsequences
 
-#: ``algo.safe_exploration`` choices: none (the paper's exploration) | dc (``ScreenedExploration``)
+#: ``exploration.name`` choices: none (the paper's exploration) | dc (``ScreenedExploration``)
 SAFE_EXPLORATION = ("none", "dc")
 
 

@@ -4,7 +4,7 @@
 oracle_train=true``). Before the first env step the actor is fitted by maximum likelihood to the actions that
 reproduce the oracle's feasible re-dispatches (``redispatch_action``), on the observations the env gives
 for those snapshots; SSAC (or SAC) then trains from there, the critics alone for ``bc.critic_warmup_updates``
-and the actor with ``bc.weight`` x its squared distance to the labels (``gridrl.training.loop.Learner``). Runs
+and the actor with ``bc.weight`` x its squared distance to the labels (``gridrl.training.learner.Learner``). Runs
 with a warm start are named ``<algo>_bc`` so that reports keep them beside the pure ones, never in their place.
 """
 
@@ -111,3 +111,37 @@ def pretrain_actor(
             loss.backward()
             optim.step()
     return {"rows": n, "mse_before": before, "mse_after": mse(), "seconds": time.perf_counter() - start}
+
+
+def attach_demonstrations(cfg, setup) -> tuple[torch.Tensor, torch.Tensor]:
+    """The oracle's labels of ``bc.dataset`` as (observations, actions), handed to the learner's ``bc.weight``
+    term (again on resume)."""
+    demos = oracle_demonstrations(
+        setup.problem, setup.bc_data, cfg.env.action_mode, name=f"config bc.dataset={cfg.bc.dataset!r}"
+    )
+    learner = setup.learner
+    learner.demonstrations, learner.bc_weight = demos, float(cfg.bc.weight)
+    learner.bc_batch_size = int(cfg.bc.batch_size)
+    return demos
+
+
+def warm_start(cfg, setup, demos: tuple[torch.Tensor, torch.Tensor]) -> dict:
+    """Fit the actor to the demonstrations and restart the actor's average from it; returns the figures."""
+    obs, actions = demos
+    stats = pretrain_actor(
+        setup.learner.actor,
+        obs,
+        actions,
+        epochs=int(cfg.bc.epochs),
+        batch_size=int(cfg.bc.batch_size),
+        lr=float(cfg.bc.lr),
+        seed=int(cfg.seed),
+    )
+    if setup.learner.average is not None:
+        setup.learner.average.reset()
+    setup.learner.actor_delay = int(cfg.bc.critic_warmup_updates)
+    print(
+        f"behaviour cloning on {stats['rows']} oracle labels: action MSE {stats['mse_before']:.4f} -> "
+        f"{stats['mse_after']:.4f} in {stats['seconds']:.0f} s"
+    )
+    return {"dataset": str(cfg.bc.dataset), **stats}

@@ -1,0 +1,3 @@
+# SSAC's default exploration: the DC screen
+defaults:
+  - dc

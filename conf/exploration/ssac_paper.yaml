@@ -1,0 +1,3 @@
+# the paper's preset explores as the paper
+defaults:
+  - none

@@ -1,0 +1,15 @@
+# After the last collection, deterministic actor updates without the entropy term (beyond the paper;
+# gridrl.training.greedy.greedy_improvement), in validated rounds.
+objective: critics    # critics: the reward critics' value | dc: the DC model's loss change / E2 and a penalty on
+                      #   loadings and |delta f| above their margins stand in for the reward critics (raw
+                      #   observations; gridrl.envs.features.DCObjective) | critics_dc: both. SSAC's cost critic
+                      #   weighs in by cost_weight
+updates: 1000         # actor updates in all
+lr: 1.0e-4
+checks: 4             # in this many rounds, each kept only if it solves as many validation snapshots at lower losses
+validation: 1000      # snapshots of the training distribution, drawn with their own seed, that each round is checked on
+cost_weight: 1.0      # SSAC: weight of the cost critic (plain SAC: 0, its own objective)
+retries: 3            # SSAC: a round that solves fewer is taken again with 4x the cost weight, this many times
+dc_margin: 0.95       # dc, critics_dc: x each monitored element's limit
+dc_freq_margin: 0.8   # dc, critics_dc: x env.freq_tolerance_hz (null: no frequency term)
+dc_penalty: 100.0     # dc, critics_dc: weight of the loading and frequency penalty

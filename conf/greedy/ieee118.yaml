@@ -1,0 +1,3 @@
+# ieee118's default greedy step: on the DC model (greedy=none turns it off)
+defaults:
+  - dc

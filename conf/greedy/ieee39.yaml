@@ -1,0 +1,3 @@
+# ieee39's default: no greedy step
+defaults:
+  - none

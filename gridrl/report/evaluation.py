@@ -1,0 +1,209 @@
+"""Every decision maker of a report evaluated on the test split: the trained agents (``evaluate_agent``), the
+stored benchmark, oracle and AC-OPF optimum labels (``baseline_rows``) and the validated ensemble
+(``evaluate_ensemble``), each as one row of Table II with its share of the reference's loss reduction."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from omegaconf import OmegaConf
+
+from gridrl.deploy import EnsembleDecider, Snapshot, half_weights, policy_from_state
+from gridrl.envs import observation_vector
+from gridrl.powerflow import PowerFlowResult
+from gridrl.report.runs import RunFile, train_command
+from gridrl.scenarios.dataset import stored_result
+from gridrl.scenarios.problem import ControlProblem
+from gridrl.training.evaluation import References, call_times_ms, evaluate_policy, reduction_share  # noqa: F401
+
+
+def policy_decision_ms(policy, obs_size: int, repeats: int = 200) -> dict:
+    """Wall time (ms) of one deterministic decision at batch 1: median, p99."""
+    obs = torch.zeros(1, obs_size)
+    with torch.no_grad():
+        times = call_times_ms(lambda: policy(obs), repeats, warmup=10)
+    return {"median": float(np.median(times)), "p99": float(np.percentile(times, 99))}
+
+
+class PlainActor(torch.nn.Module):
+    """A deterministic policy as a TensorDict module for ``evaluate_policy``."""
+
+    def __init__(self, policy):
+        super().__init__()
+        self.policy = policy
+
+    def forward(self, td):
+        td.set("action", self.policy(td.get("observation")))
+        return td
+
+
+def snapshot_observations(problem: ControlProblem, snapshots) -> torch.Tensor:
+    """(N, obs_size) observations of test snapshots (their stored post-disturbance states, else solved)."""
+    post = stored_result(snapshots, "post")
+    if post is None:
+        rows = [Snapshot.from_mapping(snapshots[i]) for i in range(snapshots.batch_size[0])]
+        post = PowerFlowResult.concatenate([problem.solve(r.inputs()) for r in rows])
+    return torch.as_tensor(observation_vector(problem, post), dtype=torch.float32)
+
+
+@dataclass
+class AgentEvaluation:
+    """One agent evaluated on the test split: its report ``row``, its ``per_snapshot`` outcomes
+    (``evaluate_policy``'s), the ``policy`` as evaluated and the file ``state`` it came from (float16
+    weights when the report evaluates float16 policies)."""
+
+    row: dict
+    per_snapshot: dict
+    policy: object
+    state: dict
+
+
+def evaluate_agent(
+    run: RunFile, problem: ControlProblem, test, ref: References, observations: torch.Tensor | None, half: bool
+) -> AgentEvaluation:
+    """Evaluate ``run``'s policy on ``test`` with the run's own env settings; with ``half``, its float16 weights,
+    and the row says how their decisions (on ``observations``) and outcomes differ from the float32 policy's."""
+    grid, path, state = problem.grid, run.path, run.state
+    policy, meta = policy_from_state(state, path, problem)
+    result_path = run.run / "result.json"
+    trained = json.loads(result_path.read_text()) if result_path.is_file() else {}
+    label = f"{meta['algo']} seed {meta['seed']}"
+    run_cfg = OmegaConf.create(state["config"])
+    env_cfg = run_cfg.env  # the run's own action mode and reward
+    if half:
+        meta16 = {**state["meta"], "weights_dtype": "float16"}
+        state = {**state, "actor": half_weights(state["actor"]), "meta": meta16}
+        full, policy = policy, policy_from_state(state, path, problem)[0]
+        full_solved = evaluate_policy(PlainActor(full), grid, problem, test, env_cfg)["per_snapshot"]["solved"]
+    ev = evaluate_policy(PlainActor(policy), grid, problem, test, env_cfg)
+    snap = ev.pop("per_snapshot")
+    if half:
+        with torch.no_grad():
+            gap = float((policy(observations) - full(observations)).abs().max())
+        half_check = {"max_action_diff": gap, "outcome_changes": int((snap["solved"] != full_solved).sum())}
+    timing = policy_decision_ms(policy, int(meta["obs_size"]))
+    row = {
+        "label": label,
+        "algo": meta["algo"],
+        "seed": int(meta["seed"]),
+        "action_mode": meta.get("action_mode", "reserve_share"),
+        "path": str(run.run),
+        "total_cases": ev["total_cases"],
+        "unsolved_frequency": ev["unsolved_frequency"],
+        "unsolved_flows": ev["unsolved_flows"],
+        "success_rate": ev["success_rate"],
+        "mean_decision_ms": timing["median"],
+        "p99_decision_ms": timing["p99"],
+        "mean_loss_diff_pct": ev["mean_loss_diff_pct"],
+        "mean_return": ev["mean_return"],
+        **ref.shares(snap["loss_mw"], snap["solved"]),
+        "train_cost_cumulative": trained.get("train_cost_cumulative"),
+        "train_frames": trained.get("train_frames"),
+        "train_seconds": trained.get("train_seconds"),
+        "peak_rss_mb": trained.get("peak_rss_mb"),
+        "greedy": trained.get("greedy"),  # the final greedy improvement's figures (conf/greedy/)
+        "safe_exploration": exploration_of(run_cfg),
+        "rejected_transitions": trained.get("rejected_transitions", 0),  # stored unexecuted (the DC screen)
+        "train_command": train_command(run.run),
+        **({"float16_vs_float32": half_check} if half else {}),
+    }
+    return AgentEvaluation(row=row, per_snapshot=snap, policy=policy, state=state)
+
+
+def exploration_of(run_cfg) -> str:
+    """A run's exploration (conf/exploration/: none or dc); runs made before the exploration group recorded it as
+    ``algo.safe_exploration``."""
+    return OmegaConf.select(run_cfg, "exploration.name") or OmegaConf.select(run_cfg, "algo.safe_exploration") or "none"
+
+
+def baseline_rows(problem: ControlProblem, test, ref: References) -> list[dict]:
+    """Table II's rows of the split's stored labels: the proportional benchmark, the oracle and, when stored,
+    the AC-OPF optimum."""
+    n = test.batch_size[0]
+    bench_counts = test["benchmark", "overflow_count"].numpy()
+    bench_freq_ok = np.abs(test["benchmark", "freq_dev_hz"].numpy()) <= problem.freq_tolerance_hz
+    oracle_diff = ref.loss_diff_pct(ref.oracle_loss, ref.oracle_ok)
+    rows = [
+        {
+            "label": "benchmark (proportional to reserves)",
+            "total_cases": n,
+            "unsolved_frequency": int((~bench_freq_ok).sum()),
+            "unsolved_flows": int((bench_counts > 0).sum()),
+            "success_rate": float((bench_freq_ok & (bench_counts == 0)).mean()),
+            "mean_loss_diff_pct": 0.0,
+            **ref.shares(ref.bench_loss, bench_freq_ok & (bench_counts == 0)),
+        },
+        {
+            "label": "oracle (LP + AC re-dispatch)",
+            "total_cases": n,
+            "unsolved_frequency": int(
+                (np.abs(test["oracle", "freq_dev_hz"].numpy()) > problem.freq_tolerance_hz).sum()
+            ),
+            "unsolved_flows": int((test["oracle", "overflow_count"].numpy() > 0).sum()),
+            "success_rate": float(ref.oracle_ok.mean()),
+            "mean_decision_ms": float(test["oracle", "solve_ms"].numpy().mean()),
+            "mean_loss_diff_pct": float(np.nanmean(oracle_diff)),
+            **ref.shares(ref.oracle_loss, ref.oracle_ok),
+        },
+    ]
+    if ref.has_optimum:
+        optimum_diff = ref.loss_diff_pct(ref.optimum_loss, ref.optimum_ok)
+        rows.append(
+            {
+                "label": "AC-OPF optimum (IPOPT, reference)",
+                "total_cases": n,
+                "unsolved_frequency": None,
+                "unsolved_flows": None,
+                "success_rate": float(ref.optimum_ok.mean()),
+                "mean_decision_ms": float(test["optimum", "solve_ms"].numpy().mean()),
+                "mean_loss_diff_pct": float(np.nanmean(optimum_diff)),
+                **ref.shares(ref.optimum_loss, ref.optimum_ok),
+            }
+        )
+    return rows
+
+
+@dataclass
+class EnsembleEvaluation:
+    """The validated ensemble on the test split: its Table II ``row`` and its executed decisions' overflow
+    counts (N,) for Table III."""
+
+    row: dict
+    overflow_counts: np.ndarray
+
+
+def evaluate_ensemble(problem: ControlProblem, policies, test, ref: References, validation: str) -> EnsembleEvaluation:
+    """The ``EnsembleDecider`` of ``policies`` (oracle fallback, ``validation`` mode) deciding every test snapshot."""
+    decider = EnsembleDecider(problem, policies, fallback="oracle", validation=validation)
+    n = test.batch_size[0]
+    solved, counts, freq_ok, loss, totals, sources = [], [], [], [], [], {}
+    for i in range(n):
+        row = test[i]
+        post = stored_result(row, "post")
+        d = decider.decide(Snapshot.from_mapping(row), post=post)
+        solved.append(d.feasible), counts.append(d.overflow_count), loss.append(d.loss_mw)
+        freq_ok.append(abs(d.freq_dev_hz) <= problem.freq_tolerance_hz)
+        kind = d.source.split()[0]
+        sources[kind] = sources.get(kind, 0) + 1
+        totals.append(d.timings_ms["total"])
+    solved, counts, loss, freq_ok = map(np.asarray, (solved, counts, loss, freq_ok))
+    feasible_ref = ref.optimum_ok if ref.has_optimum else ref.oracle_ok
+    unsafe = int(((counts > 0) & feasible_ref).sum())
+    row = {
+        "label": f"validated ensemble of {len(policies)} (oracle fallback"
+        + (", ranked validation)" if validation == "ranked" else ")"),
+        "total_cases": n,
+        "unsolved_frequency": int((~freq_ok).sum()),
+        "unsolved_flows": int((counts > 0).sum()),
+        "success_rate": float(solved.mean()),
+        "mean_decision_ms": float(np.mean(totals)),
+        "p99_decision_ms": float(np.percentile(totals, 99)),
+        "mean_loss_diff_pct": float(np.mean(100.0 * (ref.bench_loss - loss) / ref.bench_loss)),
+        **ref.shares(loss, solved),
+        "decisions_by_source": sources,
+        "overflow_where_reference_feasible": unsafe,
+    }
+    return EnsembleEvaluation(row=row, overflow_counts=counts)

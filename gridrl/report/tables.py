@@ -1,0 +1,128 @@
+"""The report's text (markdown): the paper's Table II (with eq. 23 and the share of the reference's loss
+reduction), Table III (snapshots by number of overflows), the training table and ``report.md`` as a whole."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from gridrl.scenarios.dataset import overflow_table
+
+
+def _fmt(value, pct: bool = False, digits: int = 3) -> str:
+    """A table cell: ``-`` for None or a non-finite float, a share in % with ``pct``, floats to ``digits``."""
+    if value is None or (isinstance(value, float) and not np.isfinite(value)):
+        return "-"
+    return f"{100 * value:.2f}" if pct else (f"{value:.{digits}f}" if isinstance(value, float) else str(value))
+
+
+def table_ii(rows: list[dict]) -> str:
+    """The paper's Table II (plus eq. 23 and the share of the reference's loss reduction) in markdown,
+    one line per row dict (``label`` or ``algo`` + ``seed``, the counts of ``evaluate_policy``). The
+    reference is the AC-OPF optimum where any row has ``optimum_share``, else the oracle."""
+    key = "optimum_share" if any(r.get("optimum_share") is not None for r in rows) else "oracle_share"
+    share = "Share of optimum's loss reduction" if key == "optimum_share" else "Share of oracle's loss reduction"
+    lines = [
+        "| Agent | Total cases | Unsolved w.r.t. freq. | Unsolved w.r.t. flows | Success rate (%) | "
+        f"Avg. decision time (ms) | Loss diff. eq. 23 (%) | {share} |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for row in rows:
+        label = row.get("label") or f"{row['algo']} seed {row['seed']}"
+        lines.append(
+            f"| {label} | {row['total_cases']} | {_fmt(row.get('unsolved_frequency'))} | "
+            f"{_fmt(row.get('unsolved_flows'))} | {_fmt(row['success_rate'], pct=True)} | "
+            f"{_fmt(row.get('mean_decision_ms'))} | {_fmt(row.get('mean_loss_diff_pct'))} | {_fmt(row.get(key))} |"
+        )
+    return "\n".join(lines)
+
+
+def _greedy_cell(greedy: dict | None) -> str:
+    """The training table's summary of a run's greedy improvement (conf/greedy/)."""
+    if not greedy:
+        return "-"
+    return (
+        f"{greedy.get('objective', 'critics')}, {greedy['updates_kept']} / {greedy['updates']}, "
+        f"{greedy['validation_loss_mw_before']:.2f} -> {greedy['validation_loss_mw_after']:.2f}"
+    )
+
+
+def _training_lines(train: list[dict]) -> list[str]:
+    """The training section: one row per trained agent, the mean cumulative training cost per algo, the
+    train commands, and SSAC's cost against plain SAC's."""
+    lines = [
+        "## Training",
+        "",
+        "| Agent | exploration | env steps | seconds | peak memory (MB) | overflows met while training "
+        "(cumulative cost) | rejected draws stored unexecuted | greedy step: objective, updates kept / taken, "
+        "validation losses (MW) |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    lines += [
+        f"| {a['label']} | {a.get('safe_exploration', 'none')} | {a['train_frames']} | {a['train_seconds']:.0f} | "
+        f"{_fmt(a.get('peak_rss_mb'), digits=0)} | {a['train_cost_cumulative']:.0f} | "
+        f"{a.get('rejected_transitions', 0)} | {_greedy_cell(a.get('greedy'))} |"
+        for a in train
+    ]
+    by_algo: dict[str, list[float]] = {}
+    for a in train:
+        by_algo.setdefault(a["algo"], []).append(float(a["train_cost_cumulative"]))
+    lines += [
+        "",
+        "Mean cumulative training cost over seeds: "
+        + "; ".join(
+            f"{algo} {np.mean(v):.0f} (min {np.min(v):.0f}, max {np.max(v):.0f}, {len(v)} seeds)"
+            for algo, v in by_algo.items()
+        ),
+        "",
+    ]
+    commands = [a["train_command"] for a in train if a.get("train_command")]
+    if commands:
+        lines += ["Trained with (each run's `.hydra/overrides.yaml`):", ""] + [f"    {c}" for c in commands] + [""]
+    if "ssac" in by_algo and "sac" in by_algo:
+        ratio = np.mean(by_algo["ssac"]) / max(np.mean(by_algo["sac"]), 1e-9)
+        lines += [f"SSAC's mean cumulative training cost is {ratio:.2f} of plain SAC's.", ""]
+    return lines
+
+
+def report_markdown(report: dict, counts: dict) -> str:
+    """``report.md`` of a report dict (``make_report``'s) and Table III's overflow counts per decision maker
+    (name -> (N,) counts)."""
+    lines = [f"# Evaluation report: {report['grid']}", ""]
+    if report["command"]:
+        lines += ["Made with:", "", f"    {report['command']}", ""]
+    lines += [
+        f"{report['test_snapshots']} held-out test snapshots; success = converged, no monitored element above "
+        f"its limit and |delta f| <= {report['freq_tolerance_hz']} Hz. Decision times on {report['hardware']}"
+        + (f", power flows by {report['powerflow_algorithm']}." if report.get("powerflow_algorithm") else "."),
+        "",
+        "## Table II: testing results",
+        "",
+        table_ii(report["agents"] + report["baselines"]),
+    ]
+    ens = [b for b in report["baselines"] if "decisions_by_source" in b]
+    if ens:
+        e = ens[0]
+        lines += [
+            "",
+            f"Validated ensemble: decisions by source {e['decisions_by_source']}; executed actions leaving an "
+            f"overflow on a snapshot the reference ({report['reference']}) solves: "
+            f"{e['overflow_where_reference_feasible']}.",
+        ]
+    lines += ["", "## Table III: snapshots by number of overflows", "", overflow_table(counts), ""]
+    train = [a for a in report["agents"] if a.get("train_cost_cumulative") is not None]
+    if train:
+        lines += _training_lines(train)
+    halves = [a for a in report["agents"] if "float16_vs_float32" in a]
+    if halves:
+        lines += [
+            "Policies saved and evaluated with float16 weights (computed in float32); against the float32 "
+            "policies: "
+            + "; ".join(
+                f"{a['label']} max action difference {a['float16_vs_float32']['max_action_diff']:.1e}, "
+                f"{a['float16_vs_float32']['outcome_changes']} of {a['total_cases']} outcomes changed"
+                for a in halves
+            ),
+            "",
+        ]
+    lines += ["## Figures", ""] + [f"![{name}]({name})" for name in report["figures"]] + [""]
+    return "\n".join(lines)

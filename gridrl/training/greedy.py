@@ -1,0 +1,211 @@
+"""The final greedy step (beyond the paper): after the last collection, deterministic actor updates on the learned
+critics (and optionally the grid's DC model), in rounds that each must pass a validation split.
+
+``greedy_objective`` is the objective; ``GreedyCourse`` the rule that keeps, retries or ends rounds;
+``greedy_improvement`` runs them on a training setup (``greedy.*`` config keys, conf/greedy/).
+"""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+from omegaconf import DictConfig
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModule
+from torch import Tensor
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from gridrl.envs.features import ActionConsequences, DCObjective
+from gridrl.objectives.sac_lagrangian import SACLagrangianLoss
+from gridrl.training.builders import after_projection
+from gridrl.training.config import ConfigError
+from gridrl.training.evaluation import evaluate_policy
+from gridrl.training.splits import validation_split
+
+
+def greedy_enabled(cfg: DictConfig) -> bool:
+    """Whether the run ends with a greedy step (``greedy.objective`` other than none)."""
+    return cfg.greedy.objective != "none"
+
+
+def greedy_objective(
+    loss: SACLagrangianLoss,
+    actor: TensorDictModule,
+    tensordict: TensorDictBase,
+    cost_weight: float = 0.0,
+    model: Callable[[TensorDictBase, Tensor], Tensor] | None = None,
+    reward_critic: bool = True,
+) -> Tensor:
+    r"""The greedy step's loss on a replay batch:
+    :math:`\operatorname{mean}_s [-\min_i Q_i(s, \mu(s)) + w \max_j Q_c^j(s, \mu(s))]` with :math:`\mu` the
+    actor's deterministic action (what is evaluated and deployed) and ``cost_weight`` w. No entropy term: the
+    stochastic policy's mean keeps a margin to the critics' maximum that only its exploration noise needs. Critics
+    detached; ``actor`` reads ``tensordict``'s observation (a module with its own parameters, e.g. the
+    Polyak-averaged actor).
+
+    ``model(tensordict, action)``: a differentiable per-sample term (shape ``B``, in reward units, lower is better)
+    added to it, e.g. the DC model's loss change and loading penalty; ``reward_critic=False`` leaves the reward
+    critics out, so that the model stands in for them."""
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        action = actor(tensordict.select(*actor.in_keys, strict=False).copy())[loss.tensor_keys.action]
+    value, cost_value = loss.critic_values_at(tensordict, action, reward=reward_critic, cost=bool(cost_weight))
+    objective = torch.zeros(action.shape[:-1], dtype=action.dtype)
+    if value is not None:
+        objective = objective - value
+    if cost_value is not None:
+        objective = objective + cost_weight * cost_value
+    if model is not None:
+        objective = objective + model(tensordict, action)
+    return objective.mean()
+
+
+def greedy_model(cfg: DictConfig, problem) -> Callable[[TensorDict, torch.Tensor], torch.Tensor] | None:
+    """``greedy.objective`` dc / critics_dc: the DC model's term of the greedy objective (``DCObjective`` of the
+    replay batch's raw observations and the actor's action); None with ``critics`` or no greedy step."""
+    g = cfg.greedy
+    if g.objective in ("none", "critics"):
+        return None
+    dc = DCObjective(
+        ActionConsequences(problem, cfg.env.action_mode),
+        e2=float(cfg.env.reward.e2),
+        margin=float(g.dc_margin),
+        penalty=float(g.dc_penalty),
+        freq_tolerance_hz=problem.freq_tolerance_hz,
+        freq_margin=None if g.dc_freq_margin is None else float(g.dc_freq_margin),
+    )
+    return lambda batch, action: dc(batch.get("observation"), action)
+
+
+@dataclass
+class GreedyCourse:
+    """Which rounds of the greedy step stand. A round is kept while the policy solves at least as many validation
+    snapshots as before the first round, and is the best so far at lower mean losses; the first round that solves
+    fewer ends the course, unless retries are left: then it is undone and taken again with four times the cost
+    weight. The policy ends at the best kept round."""
+
+    total_updates: int
+    rounds: int
+    retries_left: int
+    cost_weight: float
+    success_before: float
+    best_loss_mw: float
+    best_state: dict
+    round: int = 0
+    done: int = 0  # updates taken, undone ones included
+    applied: int = 0  # updates in the current policy
+    kept: int = 0  # updates in the best policy
+    stopped: bool = False
+
+    def running(self) -> bool:
+        return not self.stopped and self.round < self.rounds
+
+    def round_updates(self) -> int:
+        """The updates of the current round (the total spread over the rounds, the first ones one more)."""
+        n = self.total_updates
+        return n // self.rounds + (1 if self.round < n % self.rounds else 0)
+
+    def judge(self, steps: int, success: float, mean_loss_mw: float, policy: torch.nn.Module) -> bool:
+        """Record a finished round of ``steps`` updates and its validation; returns whether to undo it (a retry)."""
+        self.done, self.applied = self.done + steps, self.applied + steps
+        if success < self.success_before:
+            if self.retries_left == 0:
+                self.stopped = True
+                return False
+            self.retries_left -= 1
+            self.cost_weight *= 4.0
+            self.applied -= steps
+            return True
+        if mean_loss_mw < self.best_loss_mw:
+            self.kept, self.best_loss_mw = self.applied, mean_loss_mw
+            self.best_state = copy.deepcopy(policy.state_dict())
+        self.round += 1
+        return False
+
+
+def greedy_improvement(cfg: DictConfig, setup, model=None) -> dict:
+    """Deterministic improvement of the evaluated policy on the final critics: Adam steps on ``greedy_objective``
+    over replay batches, ``greedy.updates`` in all, in ``greedy.checks`` rounds, each checked on a validation split
+    (``validation_split``) and kept or undone by ``GreedyCourse``. SSAC weighs its cost critic in by
+    ``greedy.cost_weight`` and retries up to ``greedy.retries`` times; plain SAC keeps its own objective (weight
+    0). ``model`` (``greedy_model``) adds the DC model's term; with ``greedy.objective=dc`` it stands in for the
+    reward critics. ``updates`` counts every step taken, undone ones included; ``updates_kept`` those in the
+    returned policy."""
+    g, learner = cfg.greedy, setup.learner
+    n = int(g.updates)
+    if len(setup.buffer) < int(cfg.optim.batch_size):
+        raise ConfigError(
+            f"config greedy.updates={n}: the replay buffer holds {len(setup.buffer)} transitions, fewer than "
+            f"a batch (a run resumed from a checkpoint saved with checkpoint.save_buffer=false)"
+        )
+    weight = float(g.cost_weight) if cfg.algo.safe else 0.0
+    reward_critic = g.objective != "dc"
+    policy, validation = learner.policy, validation_split(cfg, setup.problem)
+    # the replay buffer holds projected observations where there is a projection: train the layers after it
+    actor = after_projection(policy) if learner.projection is not None else policy
+
+    def check() -> tuple[float, float]:
+        result = evaluate_policy(policy, setup.grid, setup.problem, validation, cfg.env)
+        return result["success_rate"], result["mean_loss_mw"]
+
+    def objective(batch: TensorDictBase, cost_weight: float) -> Tensor:
+        return greedy_objective(learner.loss, actor, batch, cost_weight, model, reward_critic)
+
+    params = list(policy.parameters())
+    grad_before = [p.requires_grad for p in params]
+    for p in params:
+        p.requires_grad_(True)
+    optim = torch.optim.Adam(params, lr=float(g.lr))
+    probe = setup.buffer.sample()
+    with torch.no_grad():
+        objective_before = -float(objective(probe, weight))
+    success_before, loss_before = check()
+    course = GreedyCourse(
+        total_updates=n,
+        rounds=int(g.checks),
+        retries_left=int(g.retries) if weight > 0 else 0,
+        cost_weight=weight,
+        success_before=success_before,
+        best_loss_mw=loss_before,
+        best_state=copy.deepcopy(policy.state_dict()),
+    )
+    while course.running():
+        start = copy.deepcopy(policy.state_dict()), copy.deepcopy(optim.state_dict())
+        steps, cost_weight = course.round_updates(), course.cost_weight
+        for _ in range(steps):
+            loss = objective(setup.buffer.sample(), cost_weight)
+            optim.zero_grad()
+            loss.backward()
+            optim.step()
+        success, mean_loss = check()
+        print(
+            f"greedy round {course.round + 1}: cost weight {cost_weight:g}, validation {success:.4f} solved, "
+            f"{mean_loss:.2f} MW"
+        )
+        if course.judge(steps, success, mean_loss, policy):
+            policy.load_state_dict(start[0])
+            optim.load_state_dict(start[1])
+    policy.load_state_dict(course.best_state)
+    for p, flag in zip(params, grad_before):
+        p.requires_grad_(flag)
+    with torch.no_grad():
+        objective_after = -float(objective(probe, weight))
+    print(
+        f"greedy improvement: {course.kept} of {course.done} updates kept, objective {objective_before:.4f} -> "
+        f"{objective_after:.4f}, validation losses {loss_before:.2f} -> {course.best_loss_mw:.2f} MW"
+    )
+    return {
+        "updates": course.done,
+        "updates_kept": course.kept,
+        "objective": str(g.objective),
+        "cost_weight": weight,
+        "cost_weight_final": course.cost_weight,
+        "objective_before": objective_before,
+        "objective_after": objective_after,
+        "validation_snapshots": int(validation.batch_size[0]),
+        "validation_success_rate": success_before,
+        "validation_loss_mw_before": loss_before,
+        "validation_loss_mw_after": course.best_loss_mw,
+    }

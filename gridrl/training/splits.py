@@ -1,0 +1,80 @@
+"""The snapshot splits a run reads besides its training stream: the held-out test split (a saved dataset or one
+generated with the run's settings and cached) and the greedy step's validation split."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from omegaconf import DictConfig
+from tensordict import TensorDict
+
+from gridrl.scenarios.dataset import DATASET_VERSION, DatasetConfig, grid_fingerprint, load_dataset, make_dataset
+from gridrl.scenarios.problem import ControlProblem
+from gridrl.training.checkpoint import CheckpointMismatchError
+
+
+def eval_dataset(cfg: DictConfig, grid, problem: ControlProblem | None = None):
+    """The held-out snapshots: a saved dataset (``dataset.path``), or generated with the run's settings
+    and cached (regenerated when the cached one was made by another dataset version, grid layout or
+    settings). With ``problem``, a split made for another grid layout is refused."""
+    fingerprint = grid_fingerprint(problem) if problem is not None else None
+    config = None
+    if cfg.dataset.path:
+        out = Path(cfg.dataset.path)
+    else:
+        out = Path(cfg.dataset.cache_dir) / f"{grid.name}_test{cfg.dataset.n_test}_s{cfg.dataset.seed}"
+        config = DatasetConfig(
+            n_snapshots=int(cfg.dataset.n_test) + 1,
+            test_size=int(cfg.dataset.n_test),
+            seed=int(cfg.dataset.seed),
+            oracle=bool(cfg.dataset.oracle),
+            oracle_preset=str(cfg.dataset.get("oracle_preset", "near_optimal")),
+            optimum=bool(cfg.dataset.get("optimum", False)),
+            n_workers=int(cfg.dataset.n_workers),
+            freq_tolerance_hz=float(cfg.env.freq_tolerance_hz),
+        )
+    _, test, meta = cached_split(grid, out, config, fingerprint)
+    if fingerprint is not None and meta.get("fingerprint") != fingerprint:
+        raise CheckpointMismatchError(
+            f"dataset {out}: made for fingerprint {meta.get('fingerprint')}, grid {grid.name} has {fingerprint}"
+        )
+    return test, meta
+
+
+def validation_split(cfg: DictConfig, problem: ControlProblem) -> TensorDict:
+    """``greedy.validation`` snapshots of the training distribution drawn with their own seed (neither the
+    test split's nor the run's), cached beside the test split: what the greedy improvement is checked on."""
+    n, seed = int(cfg.greedy.validation), 1_000_000 + int(cfg.seed)
+    out = Path(cfg.dataset.cache_dir) / f"{problem.grid.name}_val{n}_s{seed}"
+    config = DatasetConfig(
+        n_snapshots=n + 1,
+        test_size=n,
+        seed=seed,
+        oracle=False,
+        n_workers=1,
+        freq_tolerance_hz=float(cfg.env.freq_tolerance_hz),
+    )
+    return cached_split(problem.grid, out, config, grid_fingerprint(problem))[1]
+
+
+def cached_split(grid, out: Path, config: DatasetConfig | None, fingerprint: str | None):
+    """``load_dataset(out)``, made first with ``config`` (None: a saved dataset, used as it is) where the
+    cached one is missing or was made by another dataset version, grid layout or settings."""
+    if config is not None and not _cache_is_current(out, config, fingerprint):
+        make_dataset(grid, config, out_dir=out, progress=False, restart=True)
+    return load_dataset(out)
+
+
+def _cache_is_current(out: Path, config: DatasetConfig, fingerprint: str | None) -> bool:
+    meta_file = out / "meta.json"
+    if not meta_file.is_file():
+        return False
+    meta = json.loads(meta_file.read_text())
+    wanted = config.identity()  # every key that makes a dataset (not the worker or thread counts)
+    made = {k: meta.get("config", {}).get(k) for k in wanted}
+    return (
+        meta.get("version") == DATASET_VERSION
+        and made == wanted
+        and (fingerprint is None or meta.get("fingerprint") == fingerprint)
+    )
