@@ -15,7 +15,7 @@ defaults:
 
 seed: 8
 network_hidden: [128, 128]  # hidden layers of every network (algo=ssac); the grid presets widen them
-torch_threads: 1           # 2 threads thrash when the env and other work share the 2 cores
+torch_threads: 1           # torch's intra-op threads (the env's power flows run on their own threads)
 progress: true
 time_budget_s: 0          # > 0: stop collecting after this many seconds (checked at evaluations)
 dataset:

@@ -84,18 +84,18 @@ def _kill_after_two_chunks(out: Path, config: dict) -> None:
 
 def _fail_after(monkeypatch, n_chunks: int) -> None:
     """Make the in-process run stop (as if killed) when it starts its chunk number ``n_chunks + 1``."""
-    run, calls = ds._run_chunk, []
+    run, calls = ds.ChunkSolver.run, []
 
     class Killed(BaseException):
         pass
 
-    def run_chunk(task):
+    def run_chunk(solver, task):
         if len(calls) == n_chunks:
             raise Killed
         calls.append(task[0].index)
-        return run(task)
+        return run(solver, task)
 
-    monkeypatch.setattr(ds, "_run_chunk", run_chunk)
+    monkeypatch.setattr(ds.ChunkSolver, "run", run_chunk)
     return Killed
 
 

@@ -113,11 +113,11 @@ def test_a_killed_ray_worker_has_its_chunk_run_again(grid, ray_cluster):
         for w in workers:
             ray.kill(w, no_restart=True)
     assert sorted(index for index, _, _ in got) == [0, 1, 2, 3]  # nothing lost, nothing twice
-    from gridrl.scenarios.dataset import _init_worker, _run_chunk
+    from gridrl.scenarios.dataset import ChunkSolver
 
-    _init_worker(grid, config)
+    solver = ChunkSolver(grid, config)
     for index, parts, _ in got:  # the re-run chunk is the chunk
-        _, expected, _ = _run_chunk(tasks[index])
+        _, expected, _ = solver.run(tasks[index])
         for name, part in expected.items():
             for key, value in part.items():
                 if (name, *key) not in TIMING_LEAVES:

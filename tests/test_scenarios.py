@@ -116,10 +116,10 @@ def test_chunk_does_not_depend_on_history(grid):
     config = DatasetConfig(**SMALL)
     seeds = np.random.SeedSequence(config.seed).spawn(3)
     chunks = [Chunk(i, 8 * i, 8, 4) for i in range(3)]  # half of each chunk oracle-labelled
-    ds._init_worker(grid, config)
-    forward = [ds._run_chunk((c, s))[1] for c, s in zip(chunks, seeds)]
-    ds._init_worker(grid, config)
-    backward = [ds._run_chunk((c, s))[1] for c, s in reversed(list(zip(chunks, seeds)))][::-1]
+    solver = ds.ChunkSolver(grid, config)
+    forward = [solver.run((c, s))[1] for c, s in zip(chunks, seeds)]
+    solver = ds.ChunkSolver(grid, config)
+    backward = [solver.run((c, s))[1] for c, s in reversed(list(zip(chunks, seeds)))][::-1]
     for a, b in zip(forward, backward):
         assert sorted(a) == sorted(b) == ["oracle", "samples"]
         for name in a:

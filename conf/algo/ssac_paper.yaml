@@ -1,4 +1,4 @@
-# The paper's Table I (for GPU runs: about 220-270 ms per update on 2 CPU cores).
+# The paper's Table I networks (sized for a GPU).
 # "Temperature 0.006" is the fixed alpha; "maximum entropy 0.1" is read as the target entropy
 # (per action dimension x n_actions is not stated; used only with fixed_alpha: false).
 # Batch 256, lr 0.001 and the replay buffer of 50,000 are set by optim=paper buffer=paper.

@@ -1,4 +1,4 @@
-"""Loss modules for safe (constrained) RL."""
+"""Layer 5: loss modules for safe (constrained) RL: ``SACLagrangianLoss`` and its Lagrange multiplier updaters."""
 
 from gridrl.objectives.lagrange import (
     FixedLagrangeMultiplier,

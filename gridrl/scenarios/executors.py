@@ -1,6 +1,7 @@
 """Where a dataset's chunks are solved beyond this process: on Ray actors (``make_dataset(executor="ray")``).
 
-Each Ray actor builds the grid's problem, sampler and oracle once (``dataset._init_worker``) and then
+Each Ray actor (``WorkerActor``) holds one worker built from a spec (``gridrl.scenarios.workers``):
+for a dataset the ``ChunkSolver`` of the grid and config (``ChunkSolverSpec``), built once, which
 solves whole chunks, one at a time, with the chunk seeds of the local executor; the dataset is the
 same, bit for bit, as the local executor's (see ``gridrl.scenarios.dataset``). The actors return a
 chunk's arrays through Ray's object store and this process writes them to the work folder, so the
@@ -21,6 +22,9 @@ import socket
 import time
 from collections import deque
 from collections.abc import Callable, Iterator
+
+from gridrl.scenarios.dataset_chunks import ChunkSolverSpec, ChunkTask
+from gridrl.scenarios.workers import WorkerSpec
 
 log = logging.getLogger(__name__)
 
@@ -83,38 +87,41 @@ def init_ray(address: str | None, local_cpus: int, key: str, error: type[Excepti
     return True
 
 
-class ChunkWorker:
-    """A Ray actor's state: the problem, sampler and oracle of one grid and config, built once."""
+class WorkerActor:
+    """A Ray actor's state: the worker ``spec.build()`` makes, built once (again when Ray restarts it)."""
 
-    def __init__(self, grid, config):
-        from gridrl.scenarios import dataset
-
-        self._dataset = dataset
-        dataset._init_worker(grid, config, None, None, True)  # no work folder: the chunks come back
+    def __init__(self, spec: WorkerSpec):
+        self.worker = spec.build()
 
     def pid(self) -> int:
         return os.getpid()
 
     def run(self, task):
-        """``dataset._run_chunk(task)``: (index, parts, stats) of one chunk."""
-        return self._dataset._run_chunk(task)
+        """The worker's ``run(task)``."""
+        return self.worker.run(task)
 
 
-def start_chunk_workers(grid, config, n_workers: int) -> list:
-    """``n_workers`` Ray actors (``ChunkWorker``), each reserving ``config.n_threads`` CPUs, fewer when
-    the cluster has fewer CPUs (said in a warning). Ray must be initialised."""
+def start_workers(spec: WorkerSpec, n_workers: int, cpus_each: int) -> list:
+    """``n_workers`` Ray actors (``WorkerActor`` of ``spec``), each reserving ``cpus_each`` CPUs, fewer when
+    the cluster has fewer CPUs (said in a warning), restarted by Ray whenever they die. Ray must be
+    initialised."""
     import ray
 
     cpus = float(ray.cluster_resources().get("CPU", 0.0))
-    fit = max(1, int(cpus // config.n_threads))
+    fit = max(1, int(cpus // cpus_each))
     if fit < n_workers:
-        log.warning("Ray cluster has %g CPUs: %d dataset workers instead of %d", cpus, fit, n_workers)
+        log.warning("Ray cluster has %g CPUs: %d workers instead of %d", cpus, fit, n_workers)
         n_workers = fit
-    actor = ray.remote(num_cpus=config.n_threads, max_restarts=-1, max_task_retries=0)(ChunkWorker)
-    return [actor.remote(grid, config) for _ in range(n_workers)]
+    actor = ray.remote(num_cpus=cpus_each, max_restarts=-1, max_task_retries=0)(WorkerActor)
+    return [actor.remote(spec) for _ in range(n_workers)]
 
 
-def map_chunks(workers: list, tasks: list) -> Iterator[tuple]:
+def start_chunk_workers(grid, config, n_workers: int) -> list:
+    """``start_workers`` of the dataset's ``ChunkSolverSpec(grid, config)``, ``config.n_threads`` CPUs each."""
+    return start_workers(ChunkSolverSpec(grid, config), n_workers, config.n_threads)
+
+
+def map_chunks(workers: list, tasks: list[ChunkTask]) -> Iterator[tuple]:
     """Run ``tasks`` (``(chunk, seed_sequence)``) on the actors ``workers``, one chunk per actor at a
     time in the order given; yields each chunk's ``(index, parts, stats)`` once, as it finishes. A
     chunk whose actor died is put back at the front and run again (``MAX_CHUNK_ATTEMPTS`` at most); the

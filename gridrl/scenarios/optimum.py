@@ -119,7 +119,7 @@ class ACOptimum:
         try:
             import casadi as ca
         except ImportError as exc:
-            raise ImportError("ACOptimum needs casadi (IPOPT): pip install 'gridrl[opf]'") from exc
+            raise ImportError("ACOptimum needs casadi (IPOPT), a dependency of gridrl: pip install casadi") from exc
 
         start = time.perf_counter()
         self.problem = problem
