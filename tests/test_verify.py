@@ -137,3 +137,23 @@ def test_failed_simulation_is_reported_with_its_reason(problem):
     assert not rep.success and not rep.settled
     assert "ANDES TDS stopped at t=" in rep.reason and "of 25 s" in rep.reason
     assert rep.t_s[-1] < step.simulation["t_end_s"]
+
+
+@pytest.mark.slow
+def test_an_outaged_monitored_line_carries_no_flow_in_the_replay(problem, simulator):
+    """With a monitored tie-line out of service, its replayed flow is zero, as in our power flow, and the replay
+    settles at the power flow's monitored flows."""
+    tie = next(m for m in problem.grid.monitored if m.kind == "tie" and len(m.branches) == 1)
+    snap, pre, _, _, benchmark = _snapshots(problem)[0]
+    snap = Snapshot(
+        gen_setpoint_mw=snap.gen_setpoint_mw,
+        load_p_mw=snap.load_p_mw,
+        load_q_mvar=snap.load_q_mvar,
+        hvdc_p_mw=snap.hvdc_p_mw,
+        branch_outage=int(tie.branches[0]),
+    )
+    rep = simulator.replay(simulator.prepare(snap, pre_hvdc_p_mw=pre), benchmark)
+    assert rep.ok, rep.reason
+    k = [m.name for m in problem.grid.monitored].index(tie.name)
+    assert np.all(rep.monitored_flow_mw[:, k] == 0.0) and rep.pf_flow_mw[k] == 0.0
+    assert rep.flow_gap_mw <= 2.0, (rep.settled_flow_mw, rep.pf_flow_mw)

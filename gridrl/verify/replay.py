@@ -273,7 +273,7 @@ class TimeDomainSimulator:
                 reason = f"ANDES TDS stopped at t={reached:.3f} s of {t_end:g} s (exit code {ss.exit_code}): {said}"
             traces = read_traces(ss, g)
         run_s = time.perf_counter() - t0
-        rep = self._summarise(ok, reason, traces, ref)
+        rep = self._summarise(ok, reason, traces, ref, int(snap.branch_outage))
         rep.timings_s = {"build": prep.build_s if prep.runs == 1 else 0.0, "run": run_s}
         if ok and not np.all(np.isfinite(rep.coi_freq_dev_hz)):
             rep.ok, rep.success, rep.reason = False, False, "NaN in the simulated frequency"
@@ -304,12 +304,14 @@ class TimeDomainSimulator:
             max_drift_hz=self.dynamics.settle["max_drift_hz"],
         )
 
-    def _summarise(self, ok: bool, reason: str, traces: Traces, ref: SteadyState) -> Replay:
+    def _summarise(self, ok: bool, reason: str, traces: Traces, ref: SteadyState, branch_outage: int = -1) -> Replay:
         """The ``Replay`` of a run's traces; a failed one when ANDES stored fewer than two steps."""
         if traces.t_s.size < 2:
             return empty_replay(reason or "ANDES stored no time steps", ref, self._criteria(), {})
         on = self.grid.branch_in_service.astype(np.float64)
-        flows = self._flows(traces.bus_voltage_pu, on)  # outage: the line's u=0 in ANDES, and zero flow here
+        if branch_outage >= 0:  # the line ANDES switched off (u=0) carries no flow, as in our power flow
+            on[branch_outage] = 0.0
+        flows = self._flows(traces.bus_voltage_pu, on)
         return summarise(ok, reason, traces, flows, ref, self._criteria())
 
 
