@@ -10,7 +10,14 @@ from tests.conftest import train_cfg
 
 
 def test_report_for_two_seeds_and_plain_sac(tmp_path):
-    common = ["collector.total_frames=512", "eval.every_frames=256", "dataset.n_test=30", "dataset.oracle=true"]
+    # the oracle as the reference (no optimum labels): the fallback the ensemble executes is then the reference's
+    common = [
+        "collector.total_frames=512",
+        "eval.every_frames=256",
+        "dataset.n_test=30",
+        "dataset.oracle=true",
+        "dataset.optimum=false",
+    ]
     runs = tmp_path / "multirun"
     results = {}
     for algo, seed in (("ssac", 1), ("ssac", 2), ("sac", 1)):
