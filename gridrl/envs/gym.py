@@ -4,31 +4,14 @@ from __future__ import annotations
 
 import gymnasium
 import numpy as np
-import torch
 from gymnasium import spaces
 
 from gridrl.envs.action_modes import check_action_mode
-from gridrl.envs.frequency_env import PHYSICAL_VECTOR_KEYS, FrequencyControlEnv
-from gridrl.envs.transforms import make_env
+from gridrl.envs.frequency_env import FrequencyControlEnv
+from gridrl.envs.gym_fast import INFO_KEYS, SingleSnapshotEnv
+from gridrl.envs.transforms import FrequencyControlReward, OverflowCost, make_env
 
-INFO_KEYS = (
-    "cost",
-    "solved",
-    "converged",
-    "freq_dev_hz",
-    "imbalance_mw",
-    "loss_mw",
-    "overflow_count",
-    "monitored_loading_frac",
-    "bus_vm_pu",
-    "bus_va_deg",
-    "bus_p_inj_mw",
-    "bus_q_inj_mvar",
-    "branch_p_from_mw",
-    "branch_p_to_mw",
-    "gen_p_mw",
-    "gen_q_mvar",
-)
+__all__ = ["INFO_KEYS", "GymFrequencyControlEnv"]
 
 
 class GymFrequencyControlEnv(gymnasium.Env):
@@ -37,6 +20,12 @@ class GymFrequencyControlEnv(gymnasium.Env):
     ``info`` after reset and every step carries ``INFO_KEYS`` (arrays in the case's row order;
     scalars as Python numbers; ``cost`` is 0 after reset). ``action_mode`` defaults to training's
     (``benchmark_residual``); ``gridrl.deploy.make_env_for(policy_file)`` makes the env a trained policy needs.
+
+    Steps and resets run on ``gridrl.envs.gym_fast.SingleSnapshotEnv``: the TorchRL env's problem, engine,
+    sampler, dataset and random generator, stepped in NumPy without TensorDicts, with bitwise the numbers and the
+    snapshot stream of ``make_env(FrequencyControlEnv(...))`` (``tests/test_gym_fast.py``), episodes of any
+    ``max_steps`` included: no case falls back to the TorchRL path. A step solves one power flow; a reset two with
+    the sampler, none with a dataset that stores its post-disturbance states (one with a dataset that does not).
     """
 
     metadata = {"render_modes": []}
@@ -54,10 +43,14 @@ class GymFrequencyControlEnv(gymnasium.Env):
             grid, dataset=dataset, max_steps=max_steps, freq_tolerance_hz=freq_tolerance_hz, **kwargs
         )
         self._env = make_env(self._base, reward=reward)
+        transforms = list(self._env.transform)
+        reward_fn = next(t for t in transforms if isinstance(t, FrequencyControlReward))
+        cost_fn = next(t for t in transforms if isinstance(t, OverflowCost))
+        self._fast = SingleSnapshotEnv(self._base, reward_fn, cost_fn)
         n_obs = self._base.observation_size()
         self.observation_space = spaces.Box(-np.inf, np.inf, shape=(n_obs,), dtype=np.float32)
         self.action_space = spaces.Box(-1.0, 1.0, shape=(self._base.n_actions,), dtype=np.float32)
-        self._td = None
+        self._ready = False
 
     @property
     def action_mode(self) -> str:
@@ -69,42 +62,15 @@ class GymFrequencyControlEnv(gymnasium.Env):
         mode than this env's: ``ActionModeMismatchError`` names both."""
         check_action_mode(policy, self.action_mode, where="this gymnasium env")
 
-    @staticmethod
-    def _info(td, cost: float) -> dict:
-        info = {"cost": cost}
-        for key in INFO_KEYS[1:]:
-            value = td.get(key).numpy()
-            if key in PHYSICAL_VECTOR_KEYS:
-                info[key] = value.astype(np.float64)
-            elif value.dtype == np.bool_:
-                info[key] = bool(value.reshape(-1)[0])
-            elif np.issubdtype(value.dtype, np.integer):
-                info[key] = int(value.reshape(-1)[0])
-            else:
-                info[key] = float(value.reshape(-1)[0])
-        return info
-
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
         if seed is not None:
             self._env.set_seed(seed)
-        self._td = self._env.reset()
-        return self._td["observation"].numpy().copy(), self._info(self._td, 0.0)
+            self._fast.reseed()
+        self._ready = True
+        return self._fast.reset()
 
     def step(self, action):
-        if self._td is None:
+        if not self._ready:
             raise RuntimeError("call reset() before step()")
-        action = np.asarray(action, dtype=np.float32)
-        td = self._td.clone(False)
-        td.set("action", torch.as_tensor(action))
-        td = self._env.step(td)
-        nxt = td.get("next")
-        self._td = nxt.exclude("reward", "cost", "done", "terminated", "truncated")
-        cost = float(nxt["cost"].item())
-        return (
-            nxt["observation"].numpy().copy(),
-            float(nxt["reward"].item()),
-            bool(nxt["terminated"].item()),
-            bool(nxt["truncated"].item()),
-            self._info(nxt, cost),
-        )
+        return self._fast.step(action)
