@@ -1,3 +1,3 @@
-# ieee39's default: no greedy step
+# ieee39's default greedy step: on the DC model (greedy=none turns it off)
 defaults:
-  - none
+  - dc
