@@ -23,7 +23,7 @@ import gridrl  # noqa: F401  (registers the gymnasium env)
 from gridrl.envs import FrequencyControlEnv, apply_redispatch, make_env
 from gridrl.envs.frequency_env import PHYSICAL_VECTOR_KEYS
 from gridrl.envs.gym import INFO_KEYS
-from gridrl.envs.gym_fast import Redispatch, RowState
+from gridrl.envs.gym_rows import Redispatch, RowState
 from gridrl.grid import load_grid
 from gridrl.scenarios.dataset import DatasetConfig, make_dataset
 
