@@ -42,6 +42,8 @@ def train_cfg(tmp_path, *overrides):
                 "dataset.oracle=false",
                 f"dataset.cache_dir={tmp_path}",
                 "progress=false",
+                # no final greedy step (ieee39's preset has one) unless a test asks for it
+                *([] if any(o.startswith("greedy=") for o in overrides) else ["greedy=none"]),
                 *overrides,
             ],
             return_hydra_config=False,
