@@ -25,7 +25,7 @@ from gridrl.deploy.policy import (
     load_policy,
 )
 from gridrl.deploy.snapshot import Snapshot, SnapshotError
-from gridrl.envs import apply_redispatch, observation_size, observation_vector
+from gridrl.envs import LEGACY_ACTION_MODE, action_mode_of, apply_redispatch, observation_size, observation_vector
 from gridrl.envs.frequency_env import ACTION_MODES, production_cost_per_h
 from gridrl.powerflow import PowerFlowInputs, PowerFlowResult
 from gridrl.scenarios.dataset import grid_fingerprint
@@ -164,9 +164,7 @@ class EnsembleDecider:
         if self._stack is not None and self.validation_threads > 1:
             self._stack.blas_threads = 1
         # how each agent's action maps to setpoints (its training env's action_mode; eq. 18 by default)
-        self._action_modes = np.array(
-            [(getattr(p, "meta", None) or {}).get("action_mode", "reserve_share") for p in self.policies]
-        )
+        self._action_modes = np.array([action_mode_of(p) or LEGACY_ACTION_MODE for p in self.policies])
         unknown = sorted(set(self._action_modes) - set(ACTION_MODES))
         if unknown:
             raise CheckpointMismatchError(f"agents with unknown action_mode {unknown}; known: {list(ACTION_MODES)}")

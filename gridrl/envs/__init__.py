@@ -3,6 +3,7 @@
 from gridrl.envs.action_modes import (
     ACTION_MODES,
     DEFAULT_ACTION_MODE,
+    LEGACY_ACTION_MODE,
     ActionModeMismatchError,
     action_mode_of,
     check_action_mode,
@@ -13,6 +14,7 @@ from gridrl.envs.transforms import FrequencyControlReward, OverflowCost, make_en
 __all__ = [
     "ACTION_MODES",
     "DEFAULT_ACTION_MODE",
+    "LEGACY_ACTION_MODE",
     "ActionModeMismatchError",
     "action_mode_of",
     "check_action_mode",

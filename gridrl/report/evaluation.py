@@ -12,11 +12,12 @@ import torch
 from omegaconf import OmegaConf
 
 from gridrl.deploy import EnsembleDecider, Snapshot, half_weights, policy_from_state
-from gridrl.envs import observation_vector
+from gridrl.envs import action_mode_of, observation_vector
 from gridrl.powerflow import PowerFlowResult
 from gridrl.report.runs import RunFile, train_command
 from gridrl.scenarios.dataset import stored_result
 from gridrl.scenarios.problem import ControlProblem
+from gridrl.training.config import exploration_name
 from gridrl.training.evaluation import References, call_times_ms, evaluate_policy, reduction_share  # noqa: F401
 
 
@@ -89,7 +90,7 @@ def evaluate_agent(
         "label": label,
         "algo": meta["algo"],
         "seed": int(meta["seed"]),
-        "action_mode": meta.get("action_mode", "reserve_share"),
+        "action_mode": action_mode_of(meta),
         "path": str(run.run),
         "total_cases": ev["total_cases"],
         "unsolved_frequency": ev["unsolved_frequency"],
@@ -105,18 +106,12 @@ def evaluate_agent(
         "train_seconds": trained.get("train_seconds"),
         "peak_rss_mb": trained.get("peak_rss_mb"),
         "greedy": trained.get("greedy"),  # the final greedy improvement's figures (conf/greedy/)
-        "safe_exploration": exploration_of(run_cfg),
+        "safe_exploration": exploration_name(run_cfg),
         "rejected_transitions": trained.get("rejected_transitions", 0),  # stored unexecuted (the DC screen)
         "train_command": train_command(run.run),
         **({"float16_vs_float32": half_check} if half else {}),
     }
     return AgentEvaluation(row=row, per_snapshot=snap, policy=policy, state=state)
-
-
-def exploration_of(run_cfg) -> str:
-    """A run's exploration (conf/exploration/: none or dc); runs made before the exploration group recorded it as
-    ``algo.safe_exploration``."""
-    return OmegaConf.select(run_cfg, "exploration.name") or OmegaConf.select(run_cfg, "algo.safe_exploration") or "none"
 
 
 def baseline_rows(problem: ControlProblem, test, ref: References) -> list[dict]:

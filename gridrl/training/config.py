@@ -78,8 +78,10 @@ def complete_config(cfg: DictConfig) -> None:
 
 
 def exploration_name(cfg: DictConfig) -> str:
-    """The run's exploration (``SAFE_EXPLORATION``: none, or dc for the DC screen)."""
-    return str(OmegaConf.select(cfg, "exploration.name") or "none")
+    """The run's exploration (``SAFE_EXPLORATION``: none, or dc for the DC screen); runs made before the exploration
+    group recorded it as ``algo.safe_exploration``."""
+    legacy = OmegaConf.select(cfg, "algo.safe_exploration")
+    return str(OmegaConf.select(cfg, "exploration.name") or legacy or "none")
 
 
 def validate_exploration(cfg: DictConfig) -> None:

@@ -24,6 +24,7 @@ import torch
 from omegaconf import DictConfig
 from tensordict import TensorDict
 
+from gridrl.envs.action_modes import action_mode_of
 from gridrl.training.builders import TRANSITION_KEYS
 from gridrl.training.checkpoint import CheckpointError, CheckpointMismatchError, check_layout, read_checkpoint
 
@@ -136,7 +137,7 @@ class ResumePoint:
         collector is made."""
         meta = setup.meta
         check_layout(path, self.meta, meta["fingerprint"], meta["obs_size"], meta["n_actions"], target="this run")
-        made_with = self.meta.get("action_mode", "reserve_share")
+        made_with = action_mode_of(self.meta)
         if made_with != meta["action_mode"]:
             raise CheckpointMismatchError(
                 f"{path}: made with env.action_mode={made_with!r}, this run has {meta['action_mode']!r}"

@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from gridrl.deploy import EnsembleDecider, Snapshot
-from gridrl.envs import apply_redispatch, observation_vector
+from gridrl.envs import LEGACY_ACTION_MODE, action_mode_of, apply_redispatch, observation_vector
 from gridrl.errors import InputError
 from gridrl.grid import load_grid
 from gridrl.scenarios.dataset import load_dataset, stored_result
@@ -60,7 +60,7 @@ def agent_proposals(decider: EnsembleDecider, snap: Snapshot, post) -> tuple[np.
         raw = np.concatenate([torch.as_tensor(p(obs)).cpu().numpy().reshape(1, -1) for p in decider.policies])
     actions = np.clip(np.nan_to_num(raw.astype(np.float64), nan=0.0), -1.0, 1.0)
     m, g = len(actions), problem.grid
-    modes = np.array([(getattr(p, "meta", None) or {}).get("action_mode", "reserve_share") for p in decider.policies])
+    modes = np.array([action_mode_of(p) or LEGACY_ACTION_MODE for p in decider.policies])
     return apply_redispatch(
         problem,
         actions,
