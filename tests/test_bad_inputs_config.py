@@ -34,10 +34,6 @@ TRAIN_CONFIGS = [  # override, what the message must say
     ("greedy=dc greedy.dc_margin=0", r"greedy.dc_margin=0: must be a finite number > 0"),
     ("greedy=dc greedy.dc_freq_margin=-0.5", r"greedy.dc_freq_margin=-0.5: must be a finite number > 0 or null"),
     ("greedy=dc greedy.dc_penalty=-1", r"greedy.dc_penalty=-1: must be a finite number >= 0"),
-    (
-        "greedy=dc algo.observation_projection=16",
-        r"greedy.objective='dc': the DC model reads raw observations, but algo.observation_projection=16",
-    ),
     ("exploration.name=shield", r"exploration.name='shield': must be one of \['none', 'dc'\]"),
     ("exploration.candidates=0", r"exploration.candidates=0: must be an integer >= 1"),
     ("exploration.margin=1.2", r"exploration.margin=1.2: must be a finite number > 0 and <= 1"),

@@ -15,7 +15,8 @@ def _step(grid, problem, policy, n=256, seed=3):
     """AC overflow counts (n,) and the predicted loadings (n, n_monitored) of ``policy``'s actions on n resets."""
     env = FrequencyControlEnv(grid, batch_size=(n,), seed=seed, problem=problem, action_mode="benchmark_residual")
     td = policy(env.reset())
-    predicted = ActionConsequences(problem).loading_frac(td["observation"], td["action"])
+    consequences = ActionConsequences(problem)
+    predicted = consequences.loading_frac(consequences.state(td["observation"]), td["action"])
     return env.step(td)["next", "overflow_count"].reshape(-1).float(), predicted
 
 
@@ -51,7 +52,8 @@ def test_after_the_warm_up_the_first_of_the_actor_draws_with_the_fewest_predicte
     action = screen(td.clone())["action"]
     torch.manual_seed(1)
     draws = actor.get_dist(td.select("observation")).sample((8,))
-    count = (consequences.loading_frac(td["observation"].expand(8, 64, -1), draws) > 0.95).sum(-1)  # (8, 64)
+    state = consequences.state(td["observation"]).expand(8, 64, -1)
+    count = (consequences.loading_frac(state, draws) > 0.95).sum(-1)  # (8, 64)
     first_fewest = torch.tensor([int(np.flatnonzero(c == c.min())[0]) for c in count.T.numpy()])
     assert torch.equal(action, draws[first_fewest, torch.arange(64)])
     assert (first_fewest[count[0] == 0] == 0).all() and (count[0] == 0).any() and (count[0] > 0).any()
@@ -86,7 +88,8 @@ def test_rejected_draws_carry_the_dc_predicted_overflow_reward_and_cost(grid, pr
     td = screen(FrequencyControlEnv(grid, batch_size=(n,), seed=7, problem=problem).reset())
     rejected = td["rejected"].squeeze(-1)
     assert rejected.dtype == torch.bool and 0 < int(rejected.sum()) <= n
-    loading = ActionConsequences(problem).loading_frac(td["observation"], td["rejected_action"])[rejected]
+    consequences = ActionConsequences(problem)
+    loading = consequences.loading_frac(consequences.state(td["observation"]), td["rejected_action"])[rejected]
     assert (loading.amax(-1) >= 1.03).all()
     over_mw = ((loading - 1.0) * torch.as_tensor(problem.limit_mw, dtype=torch.float32)).clamp_min(0.0)
     assert torch.allclose(td["rejected_reward"][rejected].squeeze(-1), -over_mw.pow(2).sum(-1) / 1.0e4)

@@ -36,9 +36,9 @@ def test_predicted_consequences_match_the_ac_power_flow(ieee118, scale):
         problem, action, env._setpoint.copy(), np.zeros((n, 1)), np.zeros((n, 1)), imbalance, "benchmark_residual"
     )
     act = torch.as_tensor(action, dtype=torch.float32)
-    _, predicted_setpoint = features.setpoints_mw(td["observation"], act)
+    _, predicted_setpoint = features.setpoints_mw(features.state(td["observation"]), act)
     assert np.abs(predicted_setpoint.double().numpy() - setpoint).max() < 10.0  # MW, of moves up to 1,000s
-    out = features(td["observation"], act).double().numpy()
+    out = features(features.state(td["observation"]), act).double().numpy()
     assert out.shape == (n, grid.n_monitored + 1) and features.n_features == grid.n_monitored + 1
     td["action"] = act
     after = env.step(td)["next"]
@@ -49,7 +49,7 @@ def test_predicted_consequences_match_the_ac_power_flow(ieee118, scale):
     assert ((out[:, :-1] > 0).any(1) == (loading > 1.0).any(1)).mean() >= 0.95
     assert np.corrcoef(100.0 * out[:, -1], loss_change)[0, 1] > 0.99
     # the frequency after the action: what is left of the imbalance plus the loss change, over droop and damping
-    freq = features.predict(td["observation"], act)[2].double().numpy()
+    freq = features.predict(features.state(td["observation"]), act)[2].double().numpy()
     freq_ac = after["freq_dev_hz"].reshape(-1).double().numpy()
     assert np.abs(freq - freq_ac).mean() < 0.1 * 0.02 and np.corrcoef(freq, freq_ac)[0, 1] > 0.99  # Hz
 
@@ -61,11 +61,12 @@ def test_critic_with_features_passes_gradients_to_the_action(ieee118):
     features = ActionConsequences(problem, "benchmark_residual")
     q = make_qvalue(obs.shape[-1], grid.n_plant, [32], features=features)
     action = torch.zeros(8, grid.n_plant, requires_grad=True)
-    value = q(TensorDict({"observation": obs, "action": action}, [8]))["state_action_value"]
+    state = features.state(obs)
+    value = q(TensorDict({"observation": obs, "action": action, "dc_state": state}, [8]))["state_action_value"]
     value.sum().backward()
     assert value.shape == (8, 1) and torch.isfinite(action.grad).all() and action.grad.abs().sum() > 0
     # the features change with the action: moving every plant up shifts the predicted flows
-    up = features(obs, torch.ones(8, grid.n_plant)) - features(obs, torch.zeros(8, grid.n_plant))
+    up = features(state, torch.ones(8, grid.n_plant)) - features(state, torch.zeros(8, grid.n_plant))
     assert up.abs().max() > 0.01
 
 
@@ -80,10 +81,11 @@ def test_dc_objective_is_the_loss_change_and_the_loading_penalty_and_steers_the_
     features = ActionConsequences(problem, "benchmark_residual")
     objective = DCObjective(features, e2=100.0, margin=0.95, penalty=100.0, freq_tolerance_hz=0.02, freq_margin=0.8)
     action = torch.rand(n, grid.n_plant) * 2.0 - 1.0
-    out, freq = features(obs, action), features.predict(obs, action)[2]
+    state = features.state(obs)
+    out, freq = features(state, action), features.predict(state, action)[2]
     excess = torch.cat([out[:, :-1] + 1.0 - 0.95, freq.abs().unsqueeze(-1) / 0.02 - 0.8], -1)
     by_hand = out[:, -1] + 100.0 * (excess.clamp_min(0.0) ** 2).sum(-1)  # 100 MW / E2 = 1
-    assert torch.allclose(objective(obs, action), by_hand)
+    assert torch.allclose(objective(state, action), by_hand)
 
     def ac_outcome(action):
         step = FrequencyControlEnv(grid, batch_size=(n,), seed=5, problem=problem, action_mode="benchmark_residual")
@@ -97,7 +99,7 @@ def test_dc_objective_is_the_loss_change_and_the_loading_penalty_and_steers_the_
     optim = torch.optim.Adam([z], lr=0.02)
     for _ in range(150):
         optim.zero_grad()
-        objective(obs, torch.tanh(z)).sum().backward()
+        objective(state, torch.tanh(z)).sum().backward()
         optim.step()
     overflows_before, losses_before, _ = ac_outcome(torch.zeros(n, grid.n_plant))
     overflows_after, losses_after, freq_ok = ac_outcome(torch.tanh(z))
@@ -108,9 +110,6 @@ def test_dc_objective_is_the_loss_change_and_the_loading_penalty_and_steers_the_
 def test_critic_features_config_is_checked(tmp_path):
     with pytest.raises(ConfigError, match=r"algo.critic_features='exact': must be one of \['none', 'dc'\]"):
         validate_config(train_cfg(tmp_path, "algo.critic_features=exact"))
-    with pytest.raises(ConfigError, match=r"algo.critic_features='dc': reads raw observations") as err:
-        validate_config(train_cfg(tmp_path, "algo.critic_features=dc", "algo.observation_projection=16"))
-    assert "\n" not in str(err.value)
     validate_config(train_cfg(tmp_path, "algo.critic_features=dc"))
 
 
@@ -121,3 +120,40 @@ def test_short_training_with_critic_features(tmp_path):
     cfg = train_cfg(tmp_path, "algo.critic_features=dc", "collector.total_frames=512", "eval.every_frames=512")
     result = train(cfg, tmp_path / "run")
     assert np.isfinite(result["mean_return"]) and result["dropped_nonfinite_transitions"] == 0
+
+
+def test_dc_state_survives_the_observation_projection(tmp_path, ieee118):
+    """With a projection the replay buffer keeps each observation's DC state beside the projected one, so the
+    critics' DC features and the DC greedy step work on it: the state's predictions are the raw observation's,
+    and a short ieee39 run with both and a 16-component projection trains and takes greedy rounds."""
+    from gridrl.training.loop import train
+
+    grid, problem = ieee118
+    env = FrequencyControlEnv(grid, batch_size=(32,), seed=2, problem=problem, action_mode="benchmark_residual")
+    obs = env.reset()["observation"]
+    features = ActionConsequences(problem, "benchmark_residual")
+    state = features.state(obs)
+    assert state.shape == (32, features.state_size) and features.state_size < obs.shape[-1]
+    # the losses' quadratic form equals the sum over branches of r ((p + shift)^2 - p^2) / base
+    action = torch.rand(32, grid.n_plant, dtype=torch.float32) * 2.0 - 1.0
+    gen_p, after = features.setpoints_mw(state, action)
+    move = (after - gen_p).double()
+    shift = move @ features.branch_ptdf.double().T
+    branch_p = obs[:, features.slices["branch_p_from_pu"]].double() * features.base_mva
+    direct = (features.branch_r_pu.double() * shift * (2.0 * branch_p + shift)).sum(-1) / features.base_mva
+    assert torch.allclose(features.predict(state, action)[1].double(), direct, rtol=1e-4, atol=1e-3)
+
+    cfg = train_cfg(
+        tmp_path,
+        "algo.critic_features=dc",
+        "algo.observation_projection=16",
+        "greedy=dc",
+        "greedy.updates=8",
+        "greedy.checks=2",
+        "greedy.validation=32",
+        "collector.total_frames=512",
+        "eval.every_frames=512",
+    )
+    result = train(cfg, tmp_path / "run")
+    assert np.isfinite(result["mean_return"]) and result["dropped_nonfinite_transitions"] == 0
+    assert result["greedy"]["updates"] >= 8

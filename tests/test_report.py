@@ -109,3 +109,26 @@ def test_report_for_two_seeds_and_plain_sac(tmp_path):
     with pytest.raises(FileNotFoundError, match="no policy.pt in it or below it and no saved policies"):
         make_report([tmp_path / "shipped"], tmp_path / "never", command="pytest")
     assert not (tmp_path / "never").exists()  # refused before any folder is made
+
+
+def test_shares_and_the_loss_gap_to_the_optimum_by_hand():
+    """Three snapshots, the third unsolved by the agent and the second infeasible for the optimum: the shares sum
+    the reductions over the snapshots both solve, the gap averages 100 (loss - optimum) / optimum over them."""
+    from gridrl.report.tables import table_ii
+    from gridrl.training.evaluation import References
+
+    refs = References(
+        bench_loss=np.array([110.0, 120.0, 130.0]),
+        oracle_ok=np.array([True, True, True]),
+        oracle_loss=np.array([101.0, 111.0, 121.0]),
+        optimum_ok=np.array([True, False, True]),
+        optimum_loss=np.array([100.0, 110.0, 120.0]),
+    )
+    out = refs.shares(np.array([104.0, 114.0, 100.0]), np.array([True, True, False]))
+    assert np.isclose(out["optimum_share"], 6.0 / 10.0)  # the first snapshot only
+    assert np.isclose(out["oracle_share"], (6.0 + 6.0) / (9.0 + 9.0))
+    assert np.isclose(out["optimum_gap_pct"], 4.0)
+    row = {"label": "agent", "total_cases": 3, "success_rate": 2 / 3, **out}
+    assert table_ii([row]).splitlines()[-1].endswith("| 0.600 | 4.000 |")
+    no_optimum = References(refs.bench_loss, refs.oracle_ok, refs.oracle_loss, None, None)
+    assert "optimum_gap_pct" not in no_optimum.shares(np.array([104.0, 114.0, 100.0]), np.array([True] * 3))

@@ -1,7 +1,8 @@
 """An action's DC-predicted consequences, differentiable in torch: features for the critics (beyond the paper).
 
-``ActionConsequences(problem, action_mode)(observation, action)`` maps the env's flat observation (raw, as the
-replay buffer holds it) and a batch of actions to what eq. 18 and the DC network model predict they do:
+``ActionConsequences(problem, action_mode)`` maps the env's flat observation (raw; ``state`` reduces it to the
+DC state, what the replay buffer keeps beside projected observations) and a batch of actions to what eq. 18 and
+the DC network model predict they do:
 each monitored element's loading after the action (flow / limit; above 1 is an overflow) and the change in
 system losses. A critic that sees these learns the cliff of eq. 22 (a safe decision earns E1, an overflow
 loses it) at its true place instead of smoothing it over the action space, and the actor's gradient runs
@@ -48,8 +49,28 @@ def observation_slices(grid) -> dict[str, slice]:
     return out
 
 
+def dc_state_slices(n_gen: int, n_monitored: int) -> dict[str, slice]:
+    """Where each quantity of ``ActionConsequences.state`` sits: the units' outputs (MW), the imbalance primary
+    response covers (MW), every monitored element's flow (MW, as ``ControlProblem.monitored_flow_mw``), the
+    signed P_from of each tie's branch (MW; 0 for flowgates) and the losses' gradient in the units' outputs (MW
+    per MW)."""
+    widths = (
+        ("gen_p_mw", n_gen),
+        ("imbalance_mw", 1),
+        ("monitored_flow_mw", n_monitored),
+        ("tie_p_mw", n_monitored),
+        ("loss_gradient", n_gen),
+    )
+    out, start = {}, 0
+    for name, width in widths:
+        out[name] = slice(start, start + width)
+        start += width
+    return out
+
+
 class ActionConsequences(nn.Module):
-    """(B, n_monitored + 1) features of (B, obs_size) raw observations and (B, n_actions) actions in [-1, 1].
+    """(B, n_monitored + 1) features of (B, state_size) DC states (``state`` of raw observations) and
+    (B, n_actions) actions in [-1, 1].
 
     Columns: the DC-predicted loading of every monitored element after the action minus 1 (0 at the limit),
     then the predicted change in losses in units of 100 MW. The setpoints before primary response are
@@ -75,6 +96,7 @@ class ActionConsequences(nn.Module):
         self.beta_mw_per_hz = float(problem.engine.beta_mw_per_hz)  # droop and load damping, the whole grid
         self.obs_size = observation_size(g)
         self.slices = observation_slices(g)
+        self.state_slices = dc_state_slices(g.n_gen, len(problem.limit_mw))
         beta = problem.engine.beta_gen_mw_per_hz
         gen_bus = g.gen_bus
         mon_ptdf = monitored_ptdf(problem)[:, gen_bus]  # (n_monitored, n_gen): MW per MW of each unit
@@ -94,6 +116,8 @@ class ActionConsequences(nn.Module):
             "limit_mw": problem.limit_mw,
             "is_tie": tie,
             "tie_branch": np.where(tie, problem.tie_branch, 0),
+            # (n_gen, n_gen) MW of losses per MW^2 of the units' moves: PTDF^T diag(r) PTDF / base
+            "loss_hessian": branch_ptdf.T @ (r_pu[:, None] * branch_ptdf) / float(g.base_mva),
         }
         for name, value in buffers.items():
             value = np.ascontiguousarray(value)  # Ray's weight sync sends contiguous tensors only
@@ -104,11 +128,30 @@ class ActionConsequences(nn.Module):
     def n_features(self) -> int:
         return int(self.limit_mw.shape[0]) + 1
 
-    def setpoints_mw(self, observation: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(observed outputs, setpoints after the action), both (B, n_gen) MW."""
+    @property
+    def state_size(self) -> int:
+        """Width of ``state``'s output."""
+        return dc_state_slices(int(self.p_max_mw.shape[0]), int(self.limit_mw.shape[0]))["loss_gradient"].stop
+
+    def state(self, observation: torch.Tensor) -> torch.Tensor:
+        """(B, state_size) DC state of (B, obs_size) raw observations (layout ``dc_state_slices``): all that
+        ``predict_state`` reads, a seventh of activsg2000's observation, so that a replay buffer of projected
+        observations can keep it beside them."""
         s = self.slices
         gen_p = observation[..., s["gen_p_pu"]] * self.base_mva
-        imbalance = observation[..., s["primary_response_pu"]] * self.base_mva  # (B, 1)
+        imbalance = observation[..., s["primary_response_pu"]] * self.base_mva
+        flow = observation[..., s["monitored_loading_frac"]] * self.limit_mw
+        branch_p = observation[..., s["branch_p_from_pu"]] * self.base_mva
+        tie_p = torch.where(self.is_tie, branch_p[..., self.tie_branch], torch.zeros_like(flow))
+        # d(losses)/d(move) at move 0, MW per MW of each unit: 2 sum_b r_b p_b PTDF_bg / base
+        loss_gradient = (2.0 * self.branch_r_pu * branch_p) @ self.branch_ptdf / self.base_mva
+        return torch.cat([gen_p, imbalance, flow, tie_p, loss_gradient], dim=-1)
+
+    def setpoints_mw(self, state: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(observed outputs, setpoints after the action), both (B, n_gen) MW, of a DC ``state``."""
+        s = self.state_slices
+        gen_p = state[..., s["gen_p_mw"]]
+        imbalance = state[..., s["imbalance_mw"]]  # (B, 1)
         before = gen_p - self.droop_share * imbalance
         up = (self.p_max_mw - before).clamp_min(0.0)
         down = (before - self.p_min_mw).clamp_min(0.0)
@@ -124,48 +167,50 @@ class ActionConsequences(nn.Module):
             after = after + torch.sign(rest) * fraction * headroom
         return gen_p, after
 
-    def loading_frac(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+    def loading_frac(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """(B, n_monitored) DC-predicted loading (flow / limit) of every monitored element after the action."""
-        gen_p, after = self.setpoints_mw(observation, action)
-        return self._loading_frac(observation, after - gen_p)
+        gen_p, after = self.setpoints_mw(state, action)
+        return self._loading_frac(state, after - gen_p)
 
-    def _loading_frac(self, observation: torch.Tensor, move_mw: torch.Tensor) -> torch.Tensor:
-        s = self.slices
-        flow = observation[..., s["monitored_loading_frac"]] * self.limit_mw
-        tie_p = observation[..., s["branch_p_from_pu"]][..., self.tie_branch] * self.base_mva
+    def _loading_frac(self, state: torch.Tensor, move_mw: torch.Tensor) -> torch.Tensor:
+        s = self.state_slices
+        flow, tie_p = state[..., s["monitored_flow_mw"]], state[..., s["tie_p_mw"]]
         shift = move_mw @ self.mon_ptdf.T
         tie_flow = (tie_p + shift).abs() + flow - tie_p.abs()
         return torch.where(self.is_tie, tie_flow, flow + shift) / self.limit_mw
 
-    def predict(self, observation: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        """One pass of eq. 18 and the DC model: (B, n_monitored) loading (flow / limit) of every monitored element,
-        (B,) change in losses (MW) and (B,) steady-state frequency deviation (Hz) after the action. The frequency:
-        the setpoints' move from the observed outputs (which already hold primary response, the droop shares summing
-        to 1) less the change in losses is the surplus that droop and load damping share, so a re-dispatch that
-        covers the imbalance and lowers losses by x MW raises f by x / beta."""
-        gen_p, after = self.setpoints_mw(observation, action)
+    def predict(self, state: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """One pass of eq. 18 and the DC model on a DC ``state``: (B, n_monitored) loading (flow / limit) of every
+        monitored element, (B,) change in losses (MW) and (B,) steady-state frequency deviation (Hz) after the
+        action. Losses: sum_b r_b ((p_b + shift_b)^2 - p_b^2) / base, i.e. the state's gradient times the move
+        plus the move's quadratic form on the network (``loss_hessian``). The frequency: the setpoints' move from
+        the observed outputs (which already hold primary response, the droop shares summing to 1) less the change
+        in losses is the surplus that droop and load damping share, so a re-dispatch that covers the imbalance and
+        lowers losses by x MW raises f by x / beta."""
+        gen_p, after = self.setpoints_mw(state, action)
         move = after - gen_p
-        branch_p = observation[..., self.slices["branch_p_from_pu"]] * self.base_mva
-        branch_shift = move @ self.branch_ptdf.T
-        loss_change_mw = (self.branch_r_pu * branch_shift * (2.0 * branch_p + branch_shift)).sum(-1) / self.base_mva
+        gradient = state[..., self.state_slices["loss_gradient"]]
+        loss_change_mw = (move * (gradient + move @ self.loss_hessian)).sum(-1)
         freq_dev_hz = (move.sum(-1) - loss_change_mw) / self.beta_mw_per_hz
-        return self._loading_frac(observation, move), loss_change_mw, freq_dev_hz
+        return self._loading_frac(state, move), loss_change_mw, freq_dev_hz
 
-    def forward(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        loading, loss_change_mw, _ = self.predict(observation, action)
+    def forward(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """(B, n_features) critic features of a DC ``state``: every monitored element's predicted loading minus 1,
+        then the predicted change in losses in units of 100 MW."""
+        loading, loss_change_mw, _ = self.predict(state, action)
         return torch.cat([loading - 1.0, loss_change_mw.unsqueeze(-1) / 100.0], dim=-1)
 
 
 class DCObjective(nn.Module):
-    """(B,) DC-model objective of (B, obs_size) raw observations and (B, n_actions) actions, in eq. 22's reward
-    units, lower is better: the predicted change in losses / E2 (eq. 22's safe reward moves by minus it) plus
-    ``penalty`` x the squared excess of every monitored element's predicted loading (flow / limit) over ``margin``
-    and of the predicted frequency deviation (|delta f| / ``freq_tolerance_hz``) over ``freq_margin`` (None: no
-    frequency term). What the greedy improvement may
-    optimise in place of the reward critics (``greedy.objective``): the DC loss change follows the AC power
-    flow's at correlation 0.997 on ieee118, where a critic learns it from noisy samples across eq. 22's cliff. The
-    frequency term matters because a re-dispatch that covers the imbalance and lowers losses by x MW leaves a
-    surplus of x MW: on ieee118 the loss reductions the DC model finds (40 MW and more) use up the 0.02 Hz."""
+    """(B,) DC-model objective of (B, state_size) DC states (``ActionConsequences.state``) and (B, n_actions)
+    actions, in eq. 22's reward units, lower is better: the predicted change in losses / E2 (eq. 22's safe reward
+    moves by minus it) plus ``penalty`` x the squared excess of every monitored element's predicted loading (flow /
+    limit) over ``margin`` and of the predicted frequency deviation (|delta f| / ``freq_tolerance_hz``) over
+    ``freq_margin`` (None: no frequency term). What the greedy improvement may optimise in place of the reward
+    critics (``greedy.objective``): the DC loss change follows the AC power flow's at correlation 0.997 on ieee118,
+    where a critic learns it from noisy samples across eq. 22's cliff. The frequency term matters because a
+    re-dispatch that covers the imbalance and lowers losses by x MW leaves a surplus of x MW: on ieee118 the loss
+    reductions the DC model finds (40 MW and more) use up the 0.02 Hz."""
 
     def __init__(
         self,
@@ -180,8 +225,8 @@ class DCObjective(nn.Module):
         self.consequences, self.e2, self.margin, self.penalty = consequences, float(e2), float(margin), float(penalty)
         self.freq_tolerance_hz, self.freq_margin = float(freq_tolerance_hz), freq_margin
 
-    def forward(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        loading, loss_change_mw, freq_dev_hz = self.consequences.predict(observation, action)
+    def forward(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        loading, loss_change_mw, freq_dev_hz = self.consequences.predict(state, action)
         excess = loading - self.margin
         if self.freq_margin is not None:
             frequency = freq_dev_hz.abs() / self.freq_tolerance_hz

@@ -56,6 +56,7 @@ AGENT_FIELDS = (
     "mean_decision_ms",
     "mean_loss_diff_pct",
     "optimum_share",
+    "optimum_gap_pct",
     "oracle_share",
     "mean_return",
     "train_cost_cumulative",

@@ -18,13 +18,15 @@ def _fmt(value, pct: bool = False, digits: int = 3) -> str:
 def table_ii(rows: list[dict]) -> str:
     """The paper's Table II (plus eq. 23 and the share of the reference's loss reduction) in markdown,
     one line per row dict (``label`` or ``algo`` + ``seed``, the counts of ``evaluate_policy``). The
-    reference is the AC-OPF optimum where any row has ``optimum_share``, else the oracle."""
+    reference is the AC-OPF optimum where any row has ``optimum_share`` (then with the mean total-loss gap to
+    it), else the oracle."""
     key = "optimum_share" if any(r.get("optimum_share") is not None for r in rows) else "oracle_share"
     share = "Share of optimum's loss reduction" if key == "optimum_share" else "Share of oracle's loss reduction"
+    gap = key == "optimum_share"
     lines = [
         "| Agent | Total cases | Unsolved w.r.t. freq. | Unsolved w.r.t. flows | Success rate (%) | "
-        f"Avg. decision time (ms) | Loss diff. eq. 23 (%) | {share} |",
-        "|---|---|---|---|---|---|---|---|",
+        f"Avg. decision time (ms) | Loss diff. eq. 23 (%) | {share} |" + (" Loss gap to optimum (%) |" if gap else ""),
+        "|---|---|---|---|---|---|---|---|" + ("---|" if gap else ""),
     ]
     for row in rows:
         label = row.get("label") or f"{row['algo']} seed {row['seed']}"
@@ -32,6 +34,7 @@ def table_ii(rows: list[dict]) -> str:
             f"| {label} | {row['total_cases']} | {_fmt(row.get('unsolved_frequency'))} | "
             f"{_fmt(row.get('unsolved_flows'))} | {_fmt(row['success_rate'], pct=True)} | "
             f"{_fmt(row.get('mean_decision_ms'))} | {_fmt(row.get('mean_loss_diff_pct'))} | {_fmt(row.get(key))} |"
+            + (f" {_fmt(row.get('optimum_gap_pct'))} |" if gap else "")
         )
     return "\n".join(lines)
 

@@ -32,6 +32,9 @@ TRANSITION_KEYS = (
     ("next", "done"),
     ("next", "terminated"),
 )
+#: the DC state (``ActionConsequences.state`` of the raw observation) beside each observation, where a run's
+#: critics or greedy step read the DC model: what they need of the grid survives the observation projection
+DC_STATE_KEYS = ("dc_state", ("next", "dc_state"))
 
 
 class NormalizedMLP(nn.Module):
@@ -39,8 +42,8 @@ class NormalizedMLP(nn.Module):
 
     The statistics are buffers, so they travel with the state dict into checkpoints, exported
     policies and ``gridrl.deploy``. Later inputs (the action of a Q network) pass unchanged.
-    ``features``: a module of the raw observation and the later inputs whose output is appended
-    (a critic's ``ActionConsequences``).
+    ``features``: a module of the last input (the DC state) and the ones between whose output replaces the
+    last input (a critic's ``ActionConsequences`` of the DC state and the action).
     """
 
     def __init__(self, mlp: nn.Module, obs_size: int, features: nn.Module | None = None):
@@ -55,8 +58,10 @@ class NormalizedMLP(nn.Module):
         self.obs_std.copy_(std)
 
     def forward(self, observation: torch.Tensor, *others: torch.Tensor) -> torch.Tensor:
-        extra = () if self.features is None else (self.features(observation, *others),)
-        return self.mlp((observation - self.obs_mean) / self.obs_std, *others, *extra)
+        if self.features is not None:
+            *others, state = others
+            others = (*others, self.features(state, *others))
+        return self.mlp((observation - self.obs_mean) / self.obs_std, *others)
 
 
 def observation_statistics(observations: torch.Tensor, min_std: float = 1e-3) -> tuple[torch.Tensor, torch.Tensor]:
@@ -153,14 +158,16 @@ def make_qvalue(
     out_key: str = "state_action_value",
     features: nn.Module | None = None,
 ) -> ValueOperator:
-    """Q(observation, action); ``features`` (``n_features`` wide) sees the raw observation and the action."""
+    """Q(observation, action); with ``features`` (``n_features`` wide) Q(observation, action, dc_state), the
+    features of the DC state and the action appended."""
     net = MLP(
         in_features=obs_size + n_actions + (features.n_features if features is not None else 0),
         out_features=1,
         num_cells=list(hidden),
         activation_class=ACTIVATIONS[activation],
     )
-    return ValueOperator(NormalizedMLP(net, obs_size, features), in_keys=["observation", "action"], out_keys=[out_key])
+    in_keys = ["observation", "action"] + ([DC_STATE_KEYS[0]] if features is not None else [])
+    return ValueOperator(NormalizedMLP(net, obs_size, features), in_keys=in_keys, out_keys=[out_key])
 
 
 def make_value(obs_size: int, hidden: list[int], activation: str = "relu") -> ValueOperator:
@@ -184,11 +191,9 @@ def make_loss(
     loss's networks learn on projected observations (what the replay buffer then holds, with
     ``obs_stats`` of the projected features); the returned actor is the projection followed by the
     loss's actor, sharing its parameters, so that it reads full observations. critic_features: a module
-    (``gridrl.envs.features.ActionConsequences``) whose output both critics get beside the observation and
-    the action; it reads raw observations, so not with ``projection``.
+    (``gridrl.envs.features.ActionConsequences``) whose output of the DC state (``dc_state``, which the replay
+    buffer then holds) and the action both critics get beside the observation and the action.
     """
-    if critic_features is not None and projection is not None:
-        raise ValueError("make_loss: critic_features read raw observations; the replay buffer holds projected ones")
     hidden, act = list(algo.hidden), algo.activation
     if projection is not None:
         obs_size = projection.n_components

@@ -114,11 +114,6 @@ def validate_greedy(cfg: DictConfig) -> None:
     check_number(cfg, "greedy.dc_margin", low=0, open_low=True)
     check_number(cfg, "greedy.dc_freq_margin", low=0, open_low=True, optional=True)
     check_number(cfg, "greedy.dc_penalty", low=0)
-    if cfg.greedy.objective != "critics" and (OmegaConf.select(cfg, "algo.observation_projection") or 0) > 0:
-        raise ConfigError(
-            f"config greedy.objective={cfg.greedy.objective!r}: the DC model reads raw observations, but "
-            f"algo.observation_projection={cfg.algo.observation_projection} stores projected ones (use critics)"
-        )
 
 
 def validate_config(cfg: DictConfig) -> None:
@@ -148,12 +143,6 @@ def validate_config(cfg: DictConfig) -> None:
         check_integer(cfg, "algo.observation_projection", low=0)
     if OmegaConf.select(cfg, "algo.critic_features") is not None:
         check_choice(cfg, "algo.critic_features", CRITIC_FEATURES)
-        if cfg.algo.critic_features != "none" and (OmegaConf.select(cfg, "algo.observation_projection") or 0) > 0:
-            raise ConfigError(
-                f"config algo.critic_features={cfg.algo.critic_features!r}: reads raw observations, but "
-                f"algo.observation_projection={cfg.algo.observation_projection} stores projected ones "
-                "(set one of them off)"
-            )
     validate_exploration(cfg)
     if cfg.buffer.size < cfg.optim.batch_size:
         raise ConfigError(

@@ -175,10 +175,15 @@ class References:
         return self.optimum_ok is not None
 
     def shares(self, loss: np.ndarray, solved: np.ndarray) -> dict:
-        """``optimum_share`` and ``oracle_share`` of a decision maker's per-snapshot losses."""
+        """``optimum_share`` and ``oracle_share`` of a decision maker's per-snapshot losses, and with the optimum
+        ``optimum_gap_pct``: the mean total-loss gap to it, 100 (loss - optimum) / optimum, over the snapshots
+        both solve (the optimality gap learned-OPF work reports)."""
         out = {"oracle_share": reduction_share(loss, self.bench_loss, self.oracle_loss, solved & self.oracle_ok)}
         if self.has_optimum:
-            out["optimum_share"] = reduction_share(loss, self.bench_loss, self.optimum_loss, solved & self.optimum_ok)
+            both = solved & self.optimum_ok
+            out["optimum_share"] = reduction_share(loss, self.bench_loss, self.optimum_loss, both)
+            gap = 100.0 * (loss - self.optimum_loss) / self.optimum_loss
+            out["optimum_gap_pct"] = float(gap[both].mean()) if both.any() else float("nan")
         return out
 
     def loss_diff_pct(self, loss: np.ndarray, ok: np.ndarray) -> np.ndarray:

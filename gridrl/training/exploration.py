@@ -86,7 +86,8 @@ class ScreenedExploration(TensorDictModuleBase):
             draws = dist.sample((k,))  # (k, b, n_actions): one actor pass, k draws of its distribution
             if self.uniform:  # behind the actor's: taken only where none of the actor's is the fewest
                 draws = torch.cat([draws, self._uniform(self.uniform, b)])
-        loading = self.consequences.loading_frac(obs.expand(draws.shape[0], b, -1), draws)  # (draws, b, n_monitored)
+        state = self.consequences.state(obs)
+        loading = self.consequences.loading_frac(state.expand(draws.shape[0], b, -1), draws)  # (draws, b, n_monitored)
         predicted = (loading > self.margin).sum(-1)
         pick = predicted.argmin(0)  # the first of the fewest
         self.rows += b

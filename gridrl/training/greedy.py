@@ -20,7 +20,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from gridrl.envs.features import ActionConsequences, DCObjective
 from gridrl.objectives.sac_lagrangian import SACLagrangianLoss
-from gridrl.training.builders import after_projection
+from gridrl.training.builders import DC_STATE_KEYS, after_projection
 from gridrl.training.config import ConfigError
 from gridrl.training.evaluation import evaluate_policy
 from gridrl.training.splits import validation_split
@@ -62,21 +62,24 @@ def greedy_objective(
     return objective.mean()
 
 
-def greedy_model(cfg: DictConfig, problem) -> Callable[[TensorDict, torch.Tensor], torch.Tensor] | None:
+def greedy_model(
+    cfg: DictConfig, consequences: ActionConsequences | None
+) -> Callable[[TensorDict, torch.Tensor], torch.Tensor] | None:
     """``greedy.objective`` dc / critics_dc: the DC model's term of the greedy objective (``DCObjective`` of the
-    replay batch's raw observations and the actor's action); None with ``critics`` or no greedy step."""
+    replay batch's DC states, which ``consequences`` computed, and the actor's action); None with ``critics`` or
+    no greedy step."""
     g = cfg.greedy
     if g.objective in ("none", "critics"):
         return None
     dc = DCObjective(
-        ActionConsequences(problem, cfg.env.action_mode),
+        consequences,
         e2=float(cfg.env.reward.e2),
         margin=float(g.dc_margin),
         penalty=float(g.dc_penalty),
-        freq_tolerance_hz=problem.freq_tolerance_hz,
+        freq_tolerance_hz=float(cfg.env.freq_tolerance_hz),
         freq_margin=None if g.dc_freq_margin is None else float(g.dc_freq_margin),
     )
-    return lambda batch, action: dc(batch.get("observation"), action)
+    return lambda batch, action: dc(batch.get(DC_STATE_KEYS[0]), action)
 
 
 @dataclass

@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
@@ -25,6 +25,8 @@ class Learner:
     optim: torch.optim.Optimizer
     average: PolicyAverage | None
     projection: ObservationProjection | None = None  # applied to transitions entering the replay buffer
+    consequences: ActionConsequences | None = None  # the DC model whose state enters the replay buffer beside
+    #   each observation (``DC_STATE_KEYS``), for the critics' features or the greedy step's DC model
     actor_delay: int = 0  # the first this many updates train the critics only (after a warm start)
     updates: int = 0
     demonstrations: tuple[torch.Tensor, torch.Tensor] | None = None  # (observations, actions) to stay close to
@@ -90,9 +92,10 @@ def make_learner(
     projection: ObservationProjection | None = None,
     problem: ControlProblem | None = None,
 ) -> Learner:
-    features = None
-    if cfg.algo.get("critic_features", "none") == "dc":
+    features = critic_features = None
+    if dc_state_needed(cfg):
         features = ActionConsequences(problem, cfg.env.action_mode)
+        critic_features = features if cfg.algo.get("critic_features", "none") == "dc" else None
     actor, loss, target_updater = make_loss(
         cfg.algo,
         obs_size,
@@ -100,7 +103,7 @@ def make_learner(
         horizon=int(cfg.env.max_steps),
         obs_stats=obs_stats,
         projection=projection,
-        critic_features=features,
+        critic_features=critic_features,
     )
     decay = float(cfg.algo.get("policy_average_decay") or 0.0)
     return Learner(
@@ -110,4 +113,12 @@ def make_learner(
         torch.optim.Adam(loss.optimizer_param_groups(), lr=float(cfg.optim.lr)),
         PolicyAverage(actor, decay) if decay > 0 else None,
         projection,
+        features,
     )
+
+
+def dc_state_needed(cfg: DictConfig) -> bool:
+    """Whether the replay buffer keeps the DC state: the critics see DC features, or the greedy step reads the DC
+    model."""
+    greedy = OmegaConf.select(cfg, "greedy.objective") or "none"
+    return cfg.algo.get("critic_features", "none") == "dc" or greedy in ("dc", "critics_dc")

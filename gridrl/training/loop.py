@@ -63,7 +63,7 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
     # random actions would only add overflows to a cloned policy's first experience
     warmup_frames = 0 if setup.bc_data is not None else int(cfg.collector.init_random_frames)
     random_frames = max(warmup_frames - progress.frames, 0)
-    model = greedy_model(cfg, setup.problem)  # built before any env step: a grid it cannot serve is refused now
+    model = greedy_model(cfg, learner.consequences)
     policy = learner.actor
     if exploration_name(cfg) == "dc":  # the screen draws the warm-up's random actions too
         policy = exploration_policy(cfg, setup, random_frames)
@@ -94,7 +94,11 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
     )
     last: dict = {}
     for batch in () if progress.complete(cfg) else collector:  # a finished run resumed collects nothing more
-        bar.update(progress.collect(batch, buffer, learner.loss, cfg.algo.cost_estimate, learner.projection))
+        bar.update(
+            progress.collect(
+                batch, buffer, learner.loss, cfg.algo.cost_estimate, learner.projection, learner.consequences
+            )
+        )
         if len(buffer) >= int(cfg.optim.batch_size) and progress.frames >= warmup_frames:
             learner.optim.param_groups[0]["lr"] = annealed_lr(cfg, progress.frames, time.perf_counter() - start)
             for _ in range(max(1, int(round(float(cfg.optim.utd_ratio) * batch.numel())))):

@@ -25,7 +25,7 @@ from omegaconf import DictConfig
 from tensordict import TensorDict
 
 from gridrl.envs.action_modes import action_mode_of
-from gridrl.training.builders import TRANSITION_KEYS
+from gridrl.training.builders import DC_STATE_KEYS, TRANSITION_KEYS
 from gridrl.training.checkpoint import CheckpointError, CheckpointMismatchError, check_layout, read_checkpoint
 
 
@@ -50,9 +50,10 @@ class Progress:
         over_time = budget > 0 and bool(self.history) and self.history[-1]["seconds"] > budget
         return self.frames >= int(cfg.collector.total_frames) or over_time
 
-    def collect(self, batch: TensorDict, buffer, loss, cost_estimate: str, projection=None) -> int:
-        """Put the finite transitions of ``batch`` into ``buffer`` (both observations through ``projection``
-        when given); returns the batch's env steps."""
+    def collect(self, batch: TensorDict, buffer, loss, cost_estimate: str, projection=None, consequences=None) -> int:
+        """Put the finite transitions of ``batch`` into ``buffer`` (with both observations' DC states
+        ``consequences.state`` when given, then both observations through ``projection`` when given); returns the
+        batch's env steps."""
         batch = batch.reshape(-1)
         transitions = batch.select(*TRANSITION_KEYS)
         if "rejected" in batch.keys():  # the screen's rejected draws: transitions never executed
@@ -63,9 +64,11 @@ class Progress:
             taught.set(("next", "cost"), batch["rejected_cost"][rejected])
             transitions = torch.cat([transitions, taught])
             self.rejected += int(rejected.sum())
-        if projection is not None:
-            with torch.no_grad():
-                for key in ("observation", ("next", "observation")):
+        with torch.no_grad():
+            for key, state_key in zip(("observation", ("next", "observation")), DC_STATE_KEYS):
+                if consequences is not None:
+                    transitions.set(state_key, consequences.state(transitions.get(key)))
+                if projection is not None:
                     transitions.set(key, projection(transitions.get(key)))
         finite = torch.ones(transitions.batch_size[0], dtype=torch.bool)
         for value in transitions.values(True, True):
@@ -145,12 +148,34 @@ class ResumePoint:
         setup.learner.load_state_dict(self.learner)
         if self.buffer is not None:
             setup.buffer.load_state_dict(self.buffer)
+            if setup.learner.consequences is not None:
+                add_dc_states(setup.buffer, setup.learner, path)
         print(f"resumed from {path} at {self.progress['frames']} env steps")
         return Progress(**self.progress)
 
     def restore_rng(self) -> None:
         """The torch RNG as the uninterrupted run had it here: call after the collector's first reset."""
         torch.set_rng_state(self.torch_rng)
+
+
+def add_dc_states(buffer, learner, path: Path) -> None:
+    """Give the transitions of a replay buffer saved without DC states (by a run whose config read no DC model:
+    a finished run launched again with a DC greedy step) their DC states, from the raw observations it holds;
+    the buffer is refilled in its storage's order. Projected observations cannot give them back: refused."""
+    n = len(buffer)
+    stored = buffer[:n].clone() if n else None
+    if stored is None or DC_STATE_KEYS[0] in stored.keys():
+        return
+    if learner.projection is not None:
+        raise CheckpointMismatchError(
+            f"{path}: its replay buffer holds projected observations without their DC states (saved by a run "
+            "without algo.critic_features=dc or a DC greedy step), which this config reads"
+        )
+    with torch.no_grad():
+        for key, state_key in zip(("observation", ("next", "observation")), DC_STATE_KEYS):
+            stored.set(state_key, learner.consequences.state(stored.get(key)))
+    buffer.empty()
+    buffer.extend(stored)
 
 
 def collector_snapshot_state(collector) -> dict | None:
