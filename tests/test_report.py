@@ -20,9 +20,12 @@ def test_report_for_two_seeds_and_plain_sac(tmp_path):
     ]
     runs = tmp_path / "multirun"
     results = {}
+    # ssac seed 2 ends with a short greedy step: the report evaluates its policy from before it too
+    greedy = ("greedy=dc", "greedy.updates=8", "greedy.checks=1", "greedy.validation=30")
     for algo, seed in (("ssac", 1), ("ssac", 2), ("sac", 1)):
+        extra = greedy if seed == 2 else ()
         results[(algo, seed)] = train(
-            train_cfg(tmp_path, f"seed={seed}", f"algo={algo}", *common), runs / algo / f"seed{seed}"
+            train_cfg(tmp_path, f"seed={seed}", f"algo={algo}", *common, *extra), runs / algo / f"seed{seed}"
         )
     hydra_dir = runs / "ssac" / "seed1" / ".hydra"  # as a Hydra run leaves it: the command is in the report
     hydra_dir.mkdir()
@@ -42,6 +45,10 @@ def test_report_for_two_seeds_and_plain_sac(tmp_path):
         assert np.isclose(agent["success_rate"], trained["success_rate"])
         assert 0.0 <= agent["success_rate"] <= 1.0 and agent["mean_decision_ms"] > 0
         assert np.isfinite(agent["mean_loss_diff_pct"])
+        # the multiplier's trace from progress.csv: plain SAC's is frozen at 0
+        assert agent["lagrange_max"] >= agent["lagrange_final"] >= 0.0
+        if agent["algo"] == "sac":
+            assert agent["lagrange_max"] == 0.0 and agent["lagrange_left_zero"] is False
     bench, oracle, ensemble = data["baselines"]
     assert bench["success_rate"] < 0.2 and oracle["success_rate"] > 0.9  # the premise on ieee39
     assert ensemble["label"].startswith("validated ensemble of 2")
@@ -57,7 +64,10 @@ def test_report_for_two_seeds_and_plain_sac(tmp_path):
 
     assert len(EnsembleDecider.from_report(ControlProblem(load_grid("ieee39")), out).policies) == 2
     md = (out / "report.md").read_text()
-    assert "Table II" in md and "Table III" in md and md.count("| ssac seed") >= 2
+    pure = [a for a in data["agents"] if "before_greedy" in a]
+    assert [a["label"] for a in pure] == ["ssac seed 2"] and 0.0 <= pure[0]["before_greedy"]["success_rate"] <= 1.0
+    assert "| ssac seed 2 before the greedy step | 30 |" in md
+    assert "Table II" in md and "Table III" in md and md.count("| ssac seed") >= 2 and "lambda: max, final" in md
     assert f"    python recipes/train.py seed=1 dataset.cache_dir={tmp_path}/cache" in md.splitlines()
     # float16 weights (the large grids' option): the saved files hold float16 matrices, load into the same
     # rounded float32 numbers, the files are smaller, and each row says what changed

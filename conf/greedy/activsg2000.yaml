@@ -1,3 +1,10 @@
-# activsg2000's default: no greedy step (the DC model reads raw observations, this preset learns on projected ones)
+# activsg2000's default greedy step: on the DC model (greedy=none turns it off), with margins closer to the limits
+# than ieee118's (on this grid the DC model's frequency is what binds the loss reduction)
 defaults:
-  - none
+  - dc
+  - _self_
+updates: 3000
+checks: 3
+validation: 500
+dc_margin: 0.98
+dc_freq_margin: 0.9

@@ -1,10 +1,13 @@
 # @package _global_
-# Training preset of activsg2000 (picked by grid=activsg2000): 2000 buses, a 9,634-dim observation.
+# Training preset of activsg2000 (picked by grid=activsg2000; its greedy step: conf/greedy/activsg2000.yaml):
+# 2000 buses, a 9,634-dim observation.
 network_hidden: [256, 256]
 algo:
   observation_projection: 512  # the networks learn on the leading principal components of the standardised
                                #   reset states (the replay buffer holds 512-dim observations)
   alpha: 3.0e-4           # the entropy bonus sums over the action's 544 dimensions
+  critic_features: dc     # the critics see each action's DC-predicted monitored loadings and loss change (from
+                          #   the DC state the replay buffer keeps beside the projected observation)
 exploration:
   uniform: 64             # the DC screen's uniform draws behind the actor's
 env:
@@ -17,6 +20,6 @@ collector:
   frames_per_batch: 128
 optim:
   utd_ratio: 0.25
-time_budget_s: 1800
+time_budget_s: 1500
 dataset:
   n_test: 2000

@@ -11,12 +11,13 @@ import numpy as np
 import torch
 from omegaconf import OmegaConf
 
-from gridrl.deploy import EnsembleDecider, Snapshot, half_weights, policy_from_state
+from gridrl.deploy import EnsembleDecider, Snapshot, half_weights, policy_from_state, read_policy_file
 from gridrl.envs import action_mode_of, observation_vector
 from gridrl.powerflow import PowerFlowResult
-from gridrl.report.runs import RunFile, train_command
+from gridrl.report.runs import RunFile, lagrange_trace, train_command
 from gridrl.scenarios.dataset import stored_result
 from gridrl.scenarios.problem import ControlProblem
+from gridrl.training.checkpoint import POLICY_BEFORE_GREEDY_FILE
 from gridrl.training.config import exploration_name
 from gridrl.training.evaluation import References, call_times_ms, evaluate_policy, reduction_share  # noqa: F401
 
@@ -108,10 +109,33 @@ def evaluate_agent(
         "greedy": trained.get("greedy"),  # the final greedy improvement's figures (conf/greedy/)
         "safe_exploration": exploration_name(run_cfg),
         "rejected_transitions": trained.get("rejected_transitions", 0),  # stored unexecuted (the DC screen)
+        **lagrange_trace(run.run),
         "train_command": train_command(run.run),
         **({"float16_vs_float32": half_check} if half else {}),
+        **before_greedy(run, problem, test, ref, env_cfg),
     }
     return AgentEvaluation(row=row, per_snapshot=snap, policy=policy, state=state)
+
+
+def before_greedy(run: RunFile, problem: ControlProblem, test, ref: References, env_cfg) -> dict:
+    """``{"before_greedy": ...}``: the run's policy as its training left it before the greedy step
+    (``policy_before_greedy.pt``, float32) on the same split, so that pure SSAC stands beside the improved
+    policy; {} for a run without a greedy step or a saved policy."""
+    path = run.run / POLICY_BEFORE_GREEDY_FILE
+    if not path.is_file():
+        return {}
+    _, state = read_policy_file(path)
+    ev = evaluate_policy(PlainActor(policy_from_state(state, path, problem)[0]), problem.grid, problem, test, env_cfg)
+    snap = ev.pop("per_snapshot")
+    return {
+        "before_greedy": {
+            "success_rate": ev["success_rate"],
+            "unsolved_frequency": ev["unsolved_frequency"],
+            "unsolved_flows": ev["unsolved_flows"],
+            "mean_loss_diff_pct": ev["mean_loss_diff_pct"],
+            **ref.shares(snap["loss_mw"], snap["solved"]),
+        }
+    }
 
 
 def baseline_rows(problem: ControlProblem, test, ref: References) -> list[dict]:

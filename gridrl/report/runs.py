@@ -77,6 +77,19 @@ def train_command(run: Path) -> str | None:
     return line.replace(f"{Path.cwd()}/", "")
 
 
+def lagrange_trace(run: Path) -> dict:
+    """The multiplier over a run's periodic evaluations (``progress.csv``): ``lagrange_max`` and
+    ``lagrange_final``, and ``lagrange_left_zero`` (whether it ever rose above 0); {} without the file."""
+    path = Path(run) / "progress.csv"
+    if not path.is_file():
+        return {}
+    with open(path) as f:
+        values = [float(r["lagrange"]) for r in csv.DictReader(f) if r.get("lagrange")]
+    if not values:
+        return {}
+    return {"lagrange_max": max(values), "lagrange_final": values[-1], "lagrange_left_zero": max(values) > 0.0}
+
+
 @dataclass
 class TrainingCurve:
     """One algo's evaluation return during training: ``frames`` (F,) env steps and ``returns`` (seeds, F),

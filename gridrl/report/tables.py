@@ -56,13 +56,14 @@ def _training_lines(train: list[dict]) -> list[str]:
         "## Training",
         "",
         "| Agent | exploration | env steps | seconds | peak memory (MB) | overflows met while training "
-        "(cumulative cost) | rejected draws stored unexecuted | greedy step: objective, updates kept / taken, "
-        "validation losses (MW) |",
-        "|---|---|---|---|---|---|---|---|",
+        "(cumulative cost) | lambda: max, final | rejected draws stored unexecuted | greedy step: objective, "
+        "updates kept / taken, validation losses (MW) |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     lines += [
         f"| {a['label']} | {a.get('safe_exploration', 'none')} | {a['train_frames']} | {a['train_seconds']:.0f} | "
         f"{_fmt(a.get('peak_rss_mb'), digits=0)} | {a['train_cost_cumulative']:.0f} | "
+        f"{_fmt(a.get('lagrange_max'), digits=4)}, {_fmt(a.get('lagrange_final'), digits=4)} | "
         f"{a.get('rejected_transitions', 0)} | {_greedy_cell(a.get('greedy'))} |"
         for a in train
     ]
@@ -110,6 +111,18 @@ def report_markdown(report: dict, counts: dict) -> str:
             f"Validated ensemble: decisions by source {e['decisions_by_source']}; executed actions leaving an "
             f"overflow on a snapshot the reference ({report['reference']}) solves: "
             f"{e['overflow_where_reference_feasible']}.",
+        ]
+    pure = [
+        {"label": f"{a['label']} before the greedy step", "total_cases": a["total_cases"], **a["before_greedy"]}
+        for a in report["agents"]
+        if a.get("before_greedy")
+    ]
+    if pure:
+        lines += [
+            "",
+            "The agents as their training left them, before the greedy step (beyond the paper; conf/greedy/):",
+            "",
+            table_ii(pure),
         ]
     lines += ["", "## Table III: snapshots by number of overflows", "", overflow_table(counts), ""]
     train = [a for a in report["agents"] if a.get("train_cost_cumulative") is not None]
