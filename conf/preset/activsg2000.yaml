@@ -20,6 +20,6 @@ collector:
   frames_per_batch: 128
 optim:
   utd_ratio: 0.25
-time_budget_s: 1500
+time_budget_s: 1200
 dataset:
   n_test: 2000
