@@ -347,6 +347,24 @@ BAD_INPUTS = [
         r"droop_pu: expected a number > 0, got inf",
     ),
     (
+        "gen_p_mw: 5",
+        overlay(_set("gen_p_mw", 5)),
+        GridConfigError,
+        r"gen_p_mw must be a list of MW, one per generator row, got 5",
+    ),
+    (
+        "gen_p_mw: three values",
+        overlay(_set("gen_p_mw", [100.0, 100.0, 100.0])),
+        GridConfigError,
+        r"gen_p_mw: expected one value per generator \(10 in case39\.m\), got a list of 3",
+    ),
+    (
+        "gen_p_mw above a unit's Pmax",
+        overlay(_set("gen_p_mw", [1.0e6] * 10)),
+        GridConfigError,
+        r"gen_p_mw\[0\] = 1e\+06 MW is outside generator row 1's limits \[0, 1040\] MW",
+    ),
+    (
         "load_damping: [1]",
         overlay(_set("load_damping", [1])),
         GridConfigError,

@@ -23,6 +23,7 @@ from gridrl.grid.matpower import (
     BUS_I,
     BUS_TYPE,
     F_BUS,
+    GEN_BUS,
     GEN_STATUS,
     GS,
     PD,
@@ -106,7 +107,13 @@ def assert_matches_pypower(grid, result: PowerFlowResult, inputs: PowerFlowInput
     dpt = np.abs(ref["branch"][:, 15] - result.branch_p_to_mw[row]).max()
     dqf = np.abs(ref["branch"][:, 14] - result.branch_q_from_mvar[row]).max()
     dqt = np.abs(ref["branch"][:, 16] - result.branch_q_to_mvar[row]).max()
-    dpg = np.abs(ref["gen"][:, PG] - result.gen_p_mw[row]).max()
+    # the slack's share among several units at the reference bus is a convention (PYPOWER: all to the first),
+    # so there the bus total is compared; every other unit's output on its own
+    ref_bus = grid.case.bus[grid.case.bus[:, BUS_TYPE] == 3, BUS_I]
+    at_ref = np.isin(grid.case.gen[:, GEN_BUS], ref_bus) & (grid.case.gen[:, GEN_STATUS] > 0)
+    ours, theirs = result.gen_p_mw[row].copy(), ref["gen"][:, PG].copy()
+    ours[at_ref], theirs[at_ref] = ours[at_ref].sum(), theirs[at_ref].sum()
+    dpg = np.abs(theirs - ours).max()
     msg = f"{grid.name} row {row}: dVm={dvm:.2e} dVa={dva:.2e} dPf={dpf:.2e} dPt={dpt:.2e} dPg={dpg:.2e}"
     assert dvm <= VM_TOL, msg
     assert dva <= 1e-4, msg
@@ -230,7 +237,11 @@ def test_single_slack_matches_pypower_on_case_injections(grid_name, request):
     assert_matches_pypower(grid, result, inputs, 0)
 
 
-@pytest.mark.parametrize("grid_name", CROSS_CHECK_GRIDS)
+#: PYPOWER takes most of a minute on the perturbed rows of the 4,661-bus grid: with the slow tests only
+PERTURBED_GRIDS = [pytest.param(n, marks=pytest.mark.slow) if n == "bundled:case4661" else n for n in CROSS_CHECK_GRIDS]
+
+
+@pytest.mark.parametrize("grid_name", PERTURBED_GRIDS)
 def test_single_slack_matches_pypower_on_perturbed_injections(grid_name, request):
     grid = _cross_check_grid(grid_name, request)
     engine = PowerFlowEngine(grid, primary_response=False)

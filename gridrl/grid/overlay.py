@@ -156,6 +156,7 @@ def _build_grid(
     monitored = build.monitored_elements(spec, branches, bus_area, areas, tie_branches)
     build.check_ratings(where, spec.limit_rule, monitored, case)
     gen_bus_rows, gen_on = build.generator_buses(case_path, case, buses)
+    case = build.with_dispatch(where, spec.gen_p_mw, case, gen_on)
     plants, plant_names = build.plants(where, spec.plants, len(case.gen), gen_bus_rows, gen_on, buses.numbers)
     gen_droop = build.gen_droop_pu(where, spec.droop_pu, len(case.gen), case_path)
     load_bus = build.load_buses(case)

@@ -6,12 +6,13 @@ Each builder resolves the overlay's bus, branch and generator references against
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
-from gridrl.grid.matpower import BUS_AREA, GEN_BUS, GEN_STATUS, PD, PMAX, QD, RATE_A, MatpowerCase
+from gridrl.grid.matpower import BUS_AREA, GEN_BUS, GEN_STATUS, PD, PG, PMAX, PMIN, QD, RATE_A, MatpowerCase
 from gridrl.grid.model import HvdcInfeed, LimitRule, MonitoredElement, ScenarioConfig, islanding_branch_mask
 from gridrl.grid.overlay_case import BranchIndex, BusIndex
 from gridrl.grid.overlay_spec import HvdcSpec, OverlaySpec, ScenarioSpec
@@ -164,6 +165,34 @@ def gen_droop_pu(where: str, droop_pu: float | list[float], n_gen: int, case_pat
             f"({n_gen} in {case_path.name}), got a list of {len(droop_pu)}"
         )
     return np.asarray(droop_pu, dtype=float)
+
+
+def with_dispatch(where: str, gen_p_mw: list[float] | None, case: MatpowerCase, gen_on: np.ndarray) -> MatpowerCase:
+    """The case with the overlay's nominal dispatch in its PG column (the file stays as it is); the case itself
+    without one. Each in-service unit's value must lie within its [Pmin, Pmax], an out-of-service unit's be 0."""
+    if gen_p_mw is None:
+        return case
+    n_gen = len(case.gen)
+    if len(gen_p_mw) != n_gen:
+        raise GridConfigError(
+            f"{where}: gen_p_mw: expected one value per generator ({n_gen} in {case.path.name}), "
+            f"got a list of {len(gen_p_mw)}"
+        )
+    p = np.asarray(gen_p_mw, dtype=float)
+    outside = gen_on & ((p < case.gen[:, PMIN] - 1e-6) | (p > case.gen[:, PMAX] + 1e-6))
+    if outside.any():
+        row = int(np.flatnonzero(outside)[0])
+        raise GridConfigError(
+            f"{where}: gen_p_mw[{row}] = {p[row]:g} MW is outside generator row {row + 1}'s limits "
+            f"[{case.gen[row, PMIN]:g}, {case.gen[row, PMAX]:g}] MW"
+        )
+    off = ~gen_on & (p != 0.0)
+    if off.any():
+        row = int(np.flatnonzero(off)[0])
+        raise GridConfigError(f"{where}: gen_p_mw[{row}] = {p[row]:g} MW for generator row {row + 1}, out of service")
+    gen = case.gen.copy()
+    gen[:, PG] = p
+    return dataclasses.replace(case, gen=gen)
 
 
 def load_buses(case: MatpowerCase) -> np.ndarray:

@@ -18,6 +18,7 @@ TOP_KEYS = {
     "frequency_hz",
     "areas",
     "droop_pu",
+    "gen_p_mw",
     "load_damping",
     "hvdc",
     "hvdc_displaces",
@@ -63,7 +64,8 @@ class ScenarioSpec:
 class OverlaySpec:
     """An overlay's checked values, the case not yet read.
 
-    ``droop_pu``: one number, or one per generator row (its count is checked against the case).
+    ``droop_pu``: one number, or one per generator row (its count is checked against the case). ``gen_p_mw``:
+    None (the case's PG column) or the nominal dispatch, one MW value per generator row.
     ``ties``: ``"all"``, ``"none"`` / None or a list of branches; ``flowgates``: mappings with a ``name`` and
     ``into_area`` or ``branches``. ``areas``: ``"case"`` / None or a mapping area -> bus list; ``plants``:
     ``"per_bus"`` / None or a mapping name -> generator rows (1-based). ``controllable_buses``: ``"all"``,
@@ -72,6 +74,7 @@ class OverlaySpec:
 
     frequency_hz: float
     droop_pu: float | list[float]
+    gen_p_mw: list[float] | None
     load_damping: float
     hvdc: tuple[HvdcSpec, ...]
     hvdc_displaces: str
@@ -93,6 +96,13 @@ def read_overlay(where: str, data: Mapping[str, Any]) -> OverlaySpec:
         raise GridConfigError(f"{where}: unknown key(s) {sorted(map(str, unknown))}; allowed: {sorted(TOP_KEYS)}")
     frequency_hz = as_number(where, "frequency_hz", data.get("frequency_hz", 60.0), low=0, low_open=True)
     droop_pu = _read_droop(where, data.get("droop_pu", 0.05))
+    gen_p_mw = data.get("gen_p_mw")
+    if gen_p_mw is not None:
+        if not is_list(gen_p_mw):
+            raise GridConfigError(
+                f"{where}: gen_p_mw must be a list of MW, one per generator row, got {short_repr(gen_p_mw)}"
+            )
+        gen_p_mw = [as_number(where, f"gen_p_mw[{i}]", v) for i, v in enumerate(gen_p_mw)]
     load_damping = as_number(where, "load_damping", data.get("load_damping", 1.0), low=0)
     hvdc = _read_hvdc(where, data.get("hvdc"))
     displaces = data.get("hvdc_displaces", "area")
@@ -114,6 +124,7 @@ def read_overlay(where: str, data: Mapping[str, Any]) -> OverlaySpec:
     return OverlaySpec(
         frequency_hz=frequency_hz,
         droop_pu=droop_pu,
+        gen_p_mw=gen_p_mw,
         load_damping=load_damping,
         hvdc=hvdc,
         hvdc_displaces=displaces,
