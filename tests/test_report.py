@@ -142,3 +142,24 @@ def test_shares_and_the_loss_gap_to_the_optimum_by_hand():
     assert table_ii([row]).splitlines()[-1].endswith("| 0.600 | 4.000 |")
     no_optimum = References(refs.bench_loss, refs.oracle_ok, refs.oracle_loss, None, None)
     assert "optimum_gap_pct" not in no_optimum.shares(np.array([104.0, 114.0, 100.0]), np.array([True] * 3))
+
+
+def test_saving_policies_drops_the_shared_projections_no_policy_names(tmp_path):
+    """A report written into a folder that held an earlier report's policies keeps one projection per grid."""
+    import shutil
+    from pathlib import Path
+
+    from gridrl.deploy import read_policy_file
+    from gridrl.report.policies import save_policies
+
+    shipped = Path(__file__).resolve().parents[1] / "docs" / "results" / "activsg2000" / "policies"
+    folder = tmp_path / "policies"
+    (folder / "shared").mkdir(parents=True)
+    shutil.copy(shipped / "ssac_seed8.pt", folder)
+    for projection in (shipped / "shared").glob("projection_*.pt"):
+        shutil.copy(projection, folder / "shared")
+    stale = folder / "shared" / "projection_0123456789abcdef.pt"
+    stale.write_bytes(b"an earlier report's")
+    save_policies(folder, [])
+    assert not stale.exists() and len(list((folder / "shared").iterdir())) == 1
+    assert read_policy_file(folder / "ssac_seed8.pt")[1]["meta"]["seed"] == 8
