@@ -42,11 +42,7 @@ def observation_slices(grid) -> dict[str, slice]:
         ("freq_dev_hz", 1),
         ("monitored_loading_frac", grid.n_monitored),
     )
-    out, start = {}, 0
-    for name, width in widths:
-        out[name] = slice(start, start + width)
-        start += width
-    return out
+    return _layout(widths)
 
 
 def dc_state_slices(n_gen: int, n_monitored: int) -> dict[str, slice]:
@@ -61,6 +57,11 @@ def dc_state_slices(n_gen: int, n_monitored: int) -> dict[str, slice]:
         ("tie_p_mw", n_monitored),
         ("loss_gradient", n_gen),
     )
+    return _layout(widths)
+
+
+def _layout(widths: tuple[tuple[str, int], ...]) -> dict[str, slice]:
+    """Consecutive slices of a flat vector, one per (name, width) in order."""
     out, start = {}, 0
     for name, width in widths:
         out[name] = slice(start, start + width)
@@ -131,7 +132,7 @@ class ActionConsequences(nn.Module):
     @property
     def state_size(self) -> int:
         """Width of ``state``'s output."""
-        return dc_state_slices(int(self.p_max_mw.shape[0]), int(self.limit_mw.shape[0]))["loss_gradient"].stop
+        return self.state_slices["loss_gradient"].stop
 
     def state(self, observation: torch.Tensor) -> torch.Tensor:
         """(B, state_size) DC state of (B, obs_size) raw observations (layout ``dc_state_slices``): all that
