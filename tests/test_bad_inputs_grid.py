@@ -365,6 +365,12 @@ BAD_INPUTS = [
         r"gen_p_mw\[0\] = 1e\+06 MW is outside generator row 1's limits \[0, 1040\] MW",
     ),
     (
+        "hvdc_displaces: region",
+        overlay(_set("hvdc_displaces", "region")),
+        GridConfigError,
+        r"hvdc_displaces must be one of \['area', 'system', 'none'\], got 'region'",
+    ),
+    (
         "load_damping: [1]",
         overlay(_set("load_damping", [1])),
         GridConfigError,

@@ -1,8 +1,8 @@
 """Checks of the bundled case4661 grid (PGLib-OPF pglib_opf_case4661_sdet.m, five control areas, two HVDC infeeds).
 
-The case's PG column (PGLib's replaced setpoints) is no power-flow solution; the overlay's ``gen_p_mw`` gives the
-SDET setpoints of the file's own notes (docs/experiments/2026-12-22-case4661-overlay.md), checked here against
-them."""
+The case's PG column (PGLib's replaced setpoints) is no power-flow solution; the overlay's ``gen_p_mw`` is the
+loss-minimal dispatch of the nominal state on the SDET setpoints of the file's own notes
+(docs/experiments/2026-12-22-case4661-dispatch.md): the notes are checked here, and the list against a new solve."""
 
 from __future__ import annotations
 
@@ -15,6 +15,8 @@ import pytest
 
 from gridrl.grid import load_grid
 from gridrl.grid.matpower import BUS_AREA, GEN_BUS, PG, read_matpower
+from gridrl.powerflow import PowerFlowInputs
+from gridrl.scenarios.optimum import ACOptimum
 from gridrl.scenarios.oracle import RedispatchOracle
 from gridrl.scenarios.problem import ControlProblem
 from gridrl.scenarios.sampler import SnapshotSampler
@@ -38,6 +40,30 @@ def _notes_setpoints(case_path, gen) -> np.ndarray:
         free[int(bus)].remove(k)
         setpoints[k] = float(old)
     return setpoints
+
+
+def sdet_grid(grid):
+    """The grid on the SDET setpoints of the file's notes, the infeeds displacing the receiving area's generation:
+    the nominal state the overlay's loss-minimal dispatch starts from."""
+    case = read_matpower(grid.case_path)
+    case.gen[:, PG] = _notes_setpoints(grid.case_path, case.gen)
+    return dataclasses.replace(grid, case=case, hvdc_displaces="area")
+
+
+def loss_minimal_dispatch(problem: ControlProblem) -> np.ndarray:
+    """(n_gen,) the loss-minimal setpoints of ``problem``'s nominal state: the AC optimum with the frequency band
+    closed (no imbalance left to primary response), every unit within its limits, the monitored limits kept."""
+    nominal = problem.nominal
+    inputs = PowerFlowInputs(
+        nominal.load_p_mw[None],
+        nominal.load_q_mvar[None],
+        nominal.gen_p_mw[None],
+        nominal.hvdc_p_mw[None],
+        np.array([-1]),
+    )
+    optimum = ACOptimum(problem, freq_margin=1.0).solve(inputs, nominal.result, nominal.gen_p_mw)
+    assert optimum.feasible
+    return optimum.gen_setpoint_mw
 
 
 @pytest.fixture(scope="module")
@@ -90,12 +116,34 @@ def test_nominal_power_flow_converges_within_limits(problem):
     assert np.all(problem.limit_mw - problem.monitored_flow_mw(result)[0] >= 500.0 - 1e-6)  # the margin, everywhere
 
 
-def test_the_overlay_dispatch_is_the_notes_sdet_setpoints(grid):
-    """gen_p_mw (in the grid's case, the file untouched) is the SDET setpoint of every in-service unit's note."""
+def test_the_sdet_start_comes_from_the_notes(grid):
+    """Every in-service unit has a note; the notes' SDET setpoints are within the units' limits, the file's PG
+    column (PGLib's replacement) is not them, and the grid's case carries the overlay's dispatch."""
     case = read_matpower(grid.case_path)
     assert len(NOTE.findall(grid.case_path.read_text())) == int(grid.gen_in_service.sum())
-    np.testing.assert_array_equal(grid.case.gen[:, PG], _notes_setpoints(grid.case_path, case.gen))
+    sdet = _notes_setpoints(grid.case_path, case.gen)[grid.gen_in_service]
+    assert np.all(sdet >= grid.gen_p_min_mw[grid.gen_in_service] - 1e-9)
+    assert np.all(sdet <= grid.gen_p_max_mw[grid.gen_in_service] + 1e-9)
+    assert not np.array_equal(case.gen[grid.gen_in_service, PG], sdet)
     assert not np.array_equal(case.gen[:, PG], grid.case.gen[:, PG])
+
+
+@pytest.mark.slow
+def test_the_overlay_dispatch_is_the_loss_minimal_dispatch_of_the_sdet_state(grid, problem):
+    """gen_p_mw is the loss-minimal dispatch of the SDET nominal state to its 0.01 MW steps: re-solved here, every
+    bus's generation within 1 MW of the list's (units at one bus are one injection: their split is arbitrary) and
+    the nominal state's losses within 0.5 MW; the SDET state's are about 530 MW higher."""
+    sdet = ControlProblem(sdet_grid(grid))
+    dispatch = loss_minimal_dispatch(sdet)
+    per_bus = np.zeros((2, grid.n_bus))
+    np.add.at(per_bus[0], grid.gen_bus, np.where(grid.gen_in_service, dispatch, 0.0))
+    np.add.at(per_bus[1], grid.gen_bus, np.where(grid.gen_in_service, grid.case.gen[:, PG], 0.0))
+    assert np.abs(per_bus[0] - per_bus[1]).max() < 1.0
+    case = dataclasses.replace(grid.case, gen=grid.case.gen.copy())
+    case.gen[:, PG] = np.where(grid.gen_in_service, dispatch, 0.0)
+    again = ControlProblem(dataclasses.replace(grid, case=case))  # the nominal state of the re-solved dispatch
+    assert abs(again.nominal.result.loss_mw[0] - problem.nominal.result.loss_mw[0]) < 0.5
+    assert sdet.nominal.result.loss_mw[0] - problem.nominal.result.loss_mw[0] > 500.0
 
 
 def test_double_pole_block_overflows_under_the_benchmark_and_a_redispatch_solves_it(problem):

@@ -171,7 +171,7 @@ class Grid:
     monitored: tuple[MonitoredElement, ...]
     limit_rule: LimitRule
     hvdc: tuple[HvdcInfeed, ...]
-    hvdc_displaces: str  # "area" | "system": where the HVDC power replaces generation in the base case
+    hvdc_displaces: str  # "area" | "system" | "none": where the HVDC power replaces generation in the base case
     plants: tuple[np.ndarray, ...]  # gen rows of each plant
     plant_names: tuple[str, ...]
     controllable_loads: np.ndarray  # (m,) load indices that may be shed

@@ -31,6 +31,9 @@ TOP_KEYS = {
     "source",
 }
 _HVDC_KEYS = {"name", "bus", "p_mw", "poles"}
+#: where the HVDC infeeds' MW replace generation in the base case: the receiving area's units, every unit, or
+#: nowhere (the case's or ``gen_p_mw``'s dispatch already carries them)
+HVDC_DISPLACES = ("area", "system", "none")
 _LIMIT_KEYS = {"rule", "margin_mw", "scale"}
 _CONTROLLABLE_KEYS = {"buses", "max_shed_fraction"}
 _SCENARIO_KEYS = {"load_scale", "monopole_probability", "line_outage_probability", "outage_candidates"}
@@ -106,8 +109,10 @@ def read_overlay(where: str, data: Mapping[str, Any]) -> OverlaySpec:
     load_damping = as_number(where, "load_damping", data.get("load_damping", 1.0), low=0)
     hvdc = _read_hvdc(where, data.get("hvdc"))
     displaces = data.get("hvdc_displaces", "area")
-    if displaces not in ("area", "system"):
-        raise GridConfigError(f"{where}: hvdc_displaces must be 'area' or 'system', got {short_repr(displaces)}")
+    if displaces not in HVDC_DISPLACES:
+        raise GridConfigError(
+            f"{where}: hvdc_displaces must be one of {list(HVDC_DISPLACES)}, got {short_repr(displaces)}"
+        )
     limit_rule = _read_limits(where, data.get("limits") or {"rule": "nominal_plus_margin", "margin_mw": 100.0})
     cl = as_mapping(where, "controllable_loads", data.get("controllable_loads"), _CONTROLLABLE_KEYS)
     max_shed = as_number(where, "controllable_loads.max_shed_fraction", cl.get("max_shed_fraction", 0.1), low=0, high=1)

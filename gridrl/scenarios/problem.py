@@ -94,7 +94,7 @@ class ControlProblem:
         inputs = self.engine.case_inputs(1)
         p_min, p_max = g.gen_p_min_mw, g.gen_p_max_mw
         gen_p = np.clip(inputs.gen_p_mw, p_min, p_max)
-        if g.hvdc:
+        if g.hvdc and g.hvdc_displaces != "none":  # "none": the dispatch already carries the infeeds
             gen_area = g.bus_area[g.gen_bus]
             for h in g.hvdc:
                 mask = (gen_area == g.bus_area[h.bus]) if g.hvdc_displaces == "area" else np.ones(g.n_gen, bool)
