@@ -19,6 +19,8 @@ oracle: true              # label the test split with the re-dispatch oracle
 oracle_preset: fast       # fast (the oracle's default) or near_optimal (closer to the AC optimum, ~3x the time)
 optimum: false            # label the test split with the AC-OPF optimum (gridrl.scenarios.optimum)
 oracle_train: false       # give the train split those labels too (the agent needs only the benchmark's)
+oracle_test_size: null    # label only the test split's first rows with the oracle (null: every row)
+optimum_test_size: null   # the same for the optimum (large grids: its 0.5-2 s per snapshot)
 store_states: null        # null: store post-disturbance states for grids <= 500 buses
 freq_tolerance_hz: 0.02
 restart: false            # discard an unfinished work folder made by other settings instead of refusing it

@@ -11,7 +11,13 @@ import hydra
 from omegaconf import DictConfig
 
 from gridrl.errors import exit_on_input_error
-from gridrl.scenarios.dataset import DatasetConfig, dataset_summary, make_dataset, overflow_table
+from gridrl.scenarios.dataset import (
+    DatasetConfig,
+    dataset_summary,
+    labelled_overflow_counts,
+    make_dataset,
+    overflow_table,
+)
 from gridrl.training.config import grid_from_cfg
 
 
@@ -43,7 +49,8 @@ def main(cfg: DictConfig) -> None:
         print(f"\n{name} split, Table III form (snapshots by number of overflowing monitored elements):")
         rows = {"Benchmark": split["benchmark", "overflow_count"].numpy()}
         if "oracle" in split.keys():
-            rows["Oracle"] = split["oracle", "overflow_count"].numpy()
+            oracle_label, oracle_counts = labelled_overflow_counts(split)
+            rows[oracle_label] = oracle_counts
         print(overflow_table(rows))
         print(
             json.dumps(

@@ -36,6 +36,7 @@ from gridrl.scenarios.dataset import (
     work_dir_of,
 )
 from gridrl.scenarios.sampler import SnapshotSampler
+from gridrl.training.evaluation import References
 
 REPO = Path(__file__).resolve().parents[1]
 # 4 chunks of 16; the test split (rows 44..63) starts inside chunk 2
@@ -251,7 +252,8 @@ def test_optimum_labels_the_test_split(grid, tmp_path, monkeypatch):
     config = DatasetConfig(**FOUR, optimum=True)
     train, test, meta = make_dataset(grid, config, out_dir=tmp_path / "ds", progress=False)
     assert "optimum" not in train.keys() and "oracle" not in train.keys()
-    assert sorted(test["optimum"].keys()) == sorted(OPTIMUM_FIELDS)
+    assert sorted(test["optimum"].keys()) == sorted(OPTIMUM_FIELDS + ("labelled",))
+    assert test["optimum", "labelled"].all()
     assert test["optimum", "gen_setpoint_mw"].shape == (20, grid.n_gen)
     assert test["optimum", "feasible"].dtype == torch.bool and test["optimum", "feasible"].all()
     np.testing.assert_array_equal(test["optimum", "gen_setpoint_mw"].numpy(), test["gen_setpoint_mw"].numpy() + 1.0)
@@ -261,6 +263,47 @@ def test_optimum_labels_the_test_split(grid, tmp_path, monkeypatch):
     plain_train, plain_test = generate_snapshots(grid, DatasetConfig(**FOUR), progress=False)
     _assert_same(train, plain_train)
     _assert_same(test.exclude("optimum"), plain_test)
+
+
+def test_labels_on_the_test_splits_first_rows_only(grid, one_go, monkeypatch):
+    """oracle_test_size / optimum_test_size: those rows carry the labels of a dataset labelled throughout (the
+    same snapshots, bit for bit), the others the unlabelled fill; the references and summaries count the
+    labelled rows alone."""
+    monkeypatch.setitem(sys.modules, "gridrl.scenarios.optimum", types.SimpleNamespace(ACOptimum=StubOptimum))
+    # test rows 44..63: the oracle's 7 cross from chunk 2 into chunk 3, the optimum's 3 stay in chunk 2
+    _, full, _ = make_dataset(grid, DatasetConfig(**FOUR, optimum=True), progress=False)
+    _, part, meta = make_dataset(
+        grid, DatasetConfig(**FOUR, optimum=True, oracle_test_size=7, optimum_test_size=3), progress=False
+    )
+    _assert_same(part.exclude("oracle", "optimum"), full.exclude("oracle", "optimum"))
+    for name, n in (("oracle", 7), ("optimum", 3)):
+        np.testing.assert_array_equal(part[name, "labelled"].numpy(), np.arange(20) < n)
+        _assert_same(part[name][:n], full[name][:n], allow=("solve_ms",))
+        assert not part[name, "feasible"][n:].any() and torch.isnan(part[name, "loss_mw"][n:]).all()
+        assert meta["timing"][f"{name}_rows"] == n
+    assert (part["oracle", "overflow_count"][7:] == -1).all()
+    ref, full_ref = References.of(part), References.of(full[:7])
+    np.testing.assert_array_equal(ref.oracle_ok, np.r_[full_ref.oracle_ok, np.zeros(13, bool)])
+    loss, solved = full["benchmark", "loss_mw"].numpy() - 0.5, np.ones(20, bool)
+    assert ref.shares(loss, solved)["oracle_share"] == full_ref.shares(loss[:7], solved[:7])["oracle_share"]
+    assert (
+        ref.shares(loss, solved)["optimum_gap_pct"]
+        == References.of(full[:3]).shares(loss[:3], solved[:3])["optimum_gap_pct"]
+    )
+    summary = ds.dataset_summary(part)
+    assert summary["oracle_labelled_snapshots"] == 7 and summary["optimum_labelled_snapshots"] == 3
+    assert summary["oracle_feasible_share"] == ds.dataset_summary(full[:7])["oracle_feasible_share"]
+    name, counts = ds.labelled_overflow_counts(part)
+    assert name == "Oracle (7 labelled snapshots)"
+    np.testing.assert_array_equal(counts, full["oracle", "overflow_count"][:7].numpy())
+    assert "oracle_labelled_snapshots" not in ds.dataset_summary(full)
+    for bad, match in (
+        (dict(oracle_test_size=0), r"oracle_test_size=0: must be an integer in \[1, test_size=20\]"),
+        (dict(optimum=True, optimum_test_size=21), r"optimum_test_size=21: must be an integer in"),
+        (dict(optimum_test_size=5), "optimum_test_size=5: optimum is false"),
+    ):
+        with pytest.raises(DatasetConfigError, match=match):
+            DatasetConfig(**FOUR, **bad)
 
 
 def test_missing_optimum_is_refused_before_work(grid, tmp_path, monkeypatch):

@@ -102,6 +102,15 @@ def test_report_for_two_seeds_and_plain_sac(tmp_path):
         assert agent["train_frames"] is None and agent["path"].endswith(".pt")
     assert "fig4_training_return.png" not in shipped["figures"]
     assert shipped["baselines"][-1]["success_rate"] == ensemble["success_rate"]
+    # on a split whose oracle labels cover its first 10 rows: the agents on all 30, the oracle on its 10
+    from gridrl.scenarios.dataset import DatasetConfig, make_dataset
+
+    config = DatasetConfig(n_snapshots=31, test_size=30, seed=3, oracle_test_size=10)
+    make_dataset(load_grid("ieee39"), config, out_dir=tmp_path / "part10", progress=False)
+    part = make_report([out], tmp_path / "part", dataset_path=tmp_path / "part10", save_policies=False)
+    assert [a["total_cases"] for a in part["agents"]] == [30, 30]
+    assert part["baselines"][0]["total_cases"] == 30 and part["baselines"][1]["total_cases"] == 10
+    assert "| Oracle (10 labelled snapshots) |" in (tmp_path / "part" / "report.md").read_text()
     # the ensemble with ranked validation: as safe, and said so in its row; a bad mode is refused before any work
     ranked = make_report(
         [runs], tmp_path / "ranked", command="pytest", save_policies=False, ensemble_validation="ranked"

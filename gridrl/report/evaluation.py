@@ -138,6 +138,21 @@ def before_greedy(run: RunFile, problem: ControlProblem, test, ref: References, 
     }
 
 
+def _labelled_rows(problem: ControlProblem, test, name: str, labelled: np.ndarray, ok: np.ndarray) -> dict:
+    """A stored label's Table II counts over the rows it labelled (``labelled``; the optimum stores no
+    frequency deviation or overflow counts, only its feasibility)."""
+    row = {"total_cases": int(labelled.sum())}
+    if name == "oracle":
+        freq = np.abs(test["oracle", "freq_dev_hz"].numpy()[labelled])
+        row["unsolved_frequency"] = int((freq > problem.freq_tolerance_hz).sum())
+        row["unsolved_flows"] = int((test["oracle", "overflow_count"].numpy()[labelled] > 0).sum())
+    else:
+        row["unsolved_frequency"] = row["unsolved_flows"] = None
+    row["success_rate"] = float(ok[labelled].mean())
+    row["mean_decision_ms"] = float(test[name, "solve_ms"].numpy()[labelled].mean())
+    return row
+
+
 def baseline_rows(problem: ControlProblem, test, ref: References) -> list[dict]:
     """Table II's rows of the split's stored labels: the proportional benchmark, the oracle and, when stored,
     the AC-OPF optimum."""
@@ -157,13 +172,7 @@ def baseline_rows(problem: ControlProblem, test, ref: References) -> list[dict]:
         },
         {
             "label": "oracle (LP + AC re-dispatch)",
-            "total_cases": n,
-            "unsolved_frequency": int(
-                (np.abs(test["oracle", "freq_dev_hz"].numpy()) > problem.freq_tolerance_hz).sum()
-            ),
-            "unsolved_flows": int((test["oracle", "overflow_count"].numpy() > 0).sum()),
-            "success_rate": float(ref.oracle_ok.mean()),
-            "mean_decision_ms": float(test["oracle", "solve_ms"].numpy().mean()),
+            **_labelled_rows(problem, test, "oracle", ref.oracle_labelled, ref.oracle_ok),
             "mean_loss_diff_pct": float(np.nanmean(oracle_diff)),
             **ref.shares(ref.oracle_loss, ref.oracle_ok),
         },
@@ -173,11 +182,7 @@ def baseline_rows(problem: ControlProblem, test, ref: References) -> list[dict]:
         rows.append(
             {
                 "label": "AC-OPF optimum (IPOPT, reference)",
-                "total_cases": n,
-                "unsolved_frequency": None,
-                "unsolved_flows": None,
-                "success_rate": float(ref.optimum_ok.mean()),
-                "mean_decision_ms": float(test["optimum", "solve_ms"].numpy().mean()),
+                **_labelled_rows(problem, test, "optimum", ref.optimum_labelled, ref.optimum_ok),
                 "mean_loss_diff_pct": float(np.nanmean(optimum_diff)),
                 **ref.shares(ref.optimum_loss, ref.optimum_ok),
             }

@@ -29,6 +29,7 @@ from gridrl.report.figures import LAMBDA_COST_FIGURE, lambda_cost_figure, paper_
 from gridrl.report.policies import save_policies as _save_policies
 from gridrl.report.runs import find_runs, read_runs, training_curves, write_training_log
 from gridrl.report.tables import report_markdown, table_ii
+from gridrl.scenarios.dataset import labelled_overflow_counts
 from gridrl.scenarios.problem import ControlProblem
 from gridrl.training.config import grid_from_cfg
 from gridrl.training.evaluation import hardware
@@ -138,7 +139,8 @@ def make_report(
     optimum_diff = ref.loss_diff_pct(ref.optimum_loss, ref.optimum_ok) if ref.has_optimum else None
     counts = {"Benchmark": test["benchmark", "overflow_count"].numpy()}
     counts.update({a["label"]: per[a["label"]]["overflow_count"] for a in agents})
-    counts["Oracle"] = test["oracle", "overflow_count"].numpy()
+    oracle_label, oracle_counts = labelled_overflow_counts(test)
+    counts[oracle_label] = oracle_counts
     if ensemble and safe:
         validated = evaluate_ensemble(problem, [e.policy for _, e in safe], test, ref, ensemble_validation)
         counts["Validated ensemble"] = validated.overflow_counts

@@ -37,6 +37,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import torch
 from tensordict import TensorDict
 
 from gridrl.grid import Grid
@@ -48,6 +49,8 @@ from gridrl.scenarios.dataset_arrays import (
     Arrays,
     batch_arrays,
     batch_to_tensordict,
+    label_mask,
+    labelled_overflow_counts,
     make_optimum,
     optimum_arrays,
     oracle_arrays,
@@ -100,6 +103,8 @@ __all__ = [
     "dataset_summary",
     "generate_snapshots",
     "grid_fingerprint",
+    "label_mask",
+    "labelled_overflow_counts",
     "load_dataset",
     "make_dataset",
     "make_optimum",
@@ -188,9 +193,10 @@ def _timing(config: DatasetConfig, stats: list[dict]) -> dict:
     n = config.n_snapshots
     total["power_flows_per_snapshot"] = total["pf_rows"] / n
     total["newton_iterations_per_snapshot"] = total["pf_iterations"] / n
-    labelled = max(total["labelled_rows"], 1)
-    total["oracle_ms_per_labelled_snapshot"] = 1e3 * total["oracle_s"] / labelled
-    total["optimum_ms_per_labelled_snapshot"] = 1e3 * total["optimum_s"] / labelled
+    for name in EXTRA_LABELS:
+        total[f"{name}_rows"] = sum(s.get(f"{name}_rows", s["labelled_rows"]) for s in stats)
+        labelled = max(total[f"{name}_rows"], 1)
+        total[f"{name}_ms_per_labelled_snapshot"] = 1e3 * total[f"{name}_s"] / labelled
     return total
 
 
@@ -306,20 +312,14 @@ def dataset_summary(data: TensorDict) -> dict:
         "benchmark_mean_loss_mw": float(data["benchmark", "loss_mw"].mean()),
         "benchmark_mean_abs_freq_dev_hz": float(data["benchmark", "freq_dev_hz"].abs().mean()),
     }
-    if "oracle" in data.keys():
-        out.update(
-            {
-                "oracle_feasible_share": float(data["oracle", "feasible"].double().mean()),
-                "oracle_mean_loss_mw": float(data["oracle", "loss_mw"].mean()),
-                "oracle_mean_solve_ms": float(data["oracle", "solve_ms"].mean()),
-            }
-        )
-    if "optimum" in data.keys():
-        out.update(
-            {
-                "optimum_feasible_share": float(data["optimum", "feasible"].double().mean()),
-                "optimum_mean_loss_mw": float(data["optimum", "loss_mw"].mean()),
-                "optimum_mean_solve_ms": float(data["optimum", "solve_ms"].mean()),
-            }
-        )
+    for name in EXTRA_LABELS:
+        if name not in data.keys():
+            continue
+        labelled = label_mask(data, name)
+        if not labelled.all():
+            out[f"{name}_labelled_snapshots"] = int(labelled.sum())
+        rows = data[name][torch.from_numpy(labelled)]
+        out[f"{name}_feasible_share"] = float(rows["feasible"].double().mean())
+        out[f"{name}_mean_loss_mw"] = float(rows["loss_mw"].mean())
+        out[f"{name}_mean_solve_ms"] = float(rows["solve_ms"].mean())
     return out

@@ -29,8 +29,31 @@ STATE_FIELDS = (
 )
 #: float fields of a stored solved state (plus its ``converged`` flag)
 RESULT_FIELDS = STATE_FIELDS + ("loss_mw", "primary_response_mw", "freq_dev_hz")
+#: the fields of each extra label, ``oracle_arrays``'s and ``optimum_arrays``'s: name -> (dtype, the grid's size
+#: of a row's vector, None for a scalar)
+LABEL_FIELDS = {
+    "oracle": {
+        "feasible": (bool, None),
+        "loss_mw": (np.float64, None),
+        "freq_dev_hz": (np.float64, None),
+        "overflow_count": (np.int64, None),
+        "solve_ms": (np.float64, None),
+        "iterations": (np.int64, None),
+        "gen_setpoint_mw": (np.float64, "n_gen"),
+        "shed_mw": (np.float64, "n_load"),
+    },
+    "optimum": {
+        "feasible": (bool, None),
+        "loss_mw": (np.float64, None),
+        "gen_setpoint_mw": (np.float64, "n_gen"),
+        "imbalance_mw": (np.float64, None),
+        "solve_ms": (np.float64, None),
+    },
+}
 #: fields of ``test["optimum"]``, as ``ACOptimum.solve_batch`` returns them
-OPTIMUM_FIELDS = ("feasible", "loss_mw", "gen_setpoint_mw", "imbalance_mw", "solve_ms")
+OPTIMUM_FIELDS = tuple(LABEL_FIELDS["optimum"])
+#: the value a label's field holds in a row the label was not computed for (its ``labelled`` flag False)
+UNLABELLED_FILL = {np.dtype(bool): False, np.dtype(np.float64): np.nan, np.dtype(np.int64): -1}
 #: wall-clock timings stored in a dataset: the only leaves that differ between identical runs
 TIMING_LEAVES = (("oracle", "solve_ms"), ("optimum", "solve_ms"))
 
@@ -103,6 +126,45 @@ def oracle_arrays(problem: ControlProblem, oracle: RedispatchOracle, batch: Snap
         ("gen_setpoint_mw",): np.array([r.gen_setpoint_mw for r in results], dtype=np.float64).reshape(-1, n_gen),
         ("shed_mw",): np.array([r.shed_mw for r in results], dtype=np.float64).reshape(-1, n_load),
     }
+
+
+def label_fields(problem: ControlProblem, name: str) -> dict[tuple[str, ...], tuple[type, tuple[int, ...]]]:
+    """The fields of label ``name`` (``LABEL_FIELDS``): key -> (dtype, shape of one row) on ``problem``'s grid."""
+    g = problem.grid
+    return {(k,): (dtype, (getattr(g, dim),) if dim else ()) for k, (dtype, dim) in LABEL_FIELDS[name].items()}
+
+
+def label_arrays(problem: ControlProblem, name: str, labelled: np.ndarray, solved: Arrays | None) -> Arrays:
+    """Label ``name``'s fields (``label_fields``) of ``len(labelled)`` rows and their ``labelled`` flag: ``solved``
+    (the label's arrays of the ``labelled`` rows, from ``oracle_arrays`` or ``optimum_arrays``; None for none) in
+    those rows, ``UNLABELLED_FILL`` in the others."""
+    fields = label_fields(problem, name)
+    out: Arrays = {
+        key: np.full((len(labelled),) + shape, UNLABELLED_FILL[np.dtype(dtype)], dtype=dtype)
+        for key, (dtype, shape) in fields.items()
+    }
+    if solved is not None:
+        if set(solved) != set(fields):
+            raise ValueError(f"{name} labels: fields {sorted(solved)}, expected {sorted(fields)}")
+        for key, value in solved.items():
+            out[key][labelled] = value
+    out["labelled",] = np.asarray(labelled, dtype=bool)
+    return out
+
+
+def label_mask(split: TensorDict, name: str) -> np.ndarray:
+    """(N,) bool: the rows of ``split`` that label ``name`` ("oracle", "optimum") was computed for (its
+    ``labelled`` flag; every row of a split stored without one)."""
+    labelled = split.get((name, "labelled"), None)
+    return np.ones(split.batch_size[0], dtype=bool) if labelled is None else labelled.numpy().astype(bool)
+
+
+def labelled_overflow_counts(split: TensorDict) -> tuple[str, np.ndarray]:
+    """Table III's row of a split's oracle labels: its name ("Oracle", with the number of rows where the label
+    covers only some) and the overflow counts of the rows it labelled."""
+    labelled = label_mask(split, "oracle")
+    name = "Oracle" if labelled.all() else f"Oracle ({int(labelled.sum())} labelled snapshots)"
+    return name, split["oracle", "overflow_count"].numpy()[labelled]
 
 
 def make_optimum(problem: ControlProblem):

@@ -18,7 +18,14 @@ import numpy as np
 import torch
 
 from gridrl.grid import Grid
-from gridrl.scenarios.dataset_arrays import Arrays, batch_arrays, make_optimum, optimum_arrays, oracle_arrays
+from gridrl.scenarios.dataset_arrays import (
+    Arrays,
+    batch_arrays,
+    label_arrays,
+    make_optimum,
+    optimum_arrays,
+    oracle_arrays,
+)
 from gridrl.scenarios.dataset_config import Chunk, DatasetConfig
 from gridrl.scenarios.oracle import RedispatchOracle
 from gridrl.scenarios.problem import ControlProblem
@@ -27,7 +34,7 @@ from gridrl.scenarios.sampler import SnapshotSampler, SolveStats
 #: a chunk to solve: the chunk and the seed its rows are drawn from
 ChunkTask = tuple[Chunk, np.random.SeedSequence]
 #: a solved chunk: (its index, its parts, its figures); parts: "samples" (every row), and "oracle" /
-#: "optimum" (the rows from ``label_from`` on, when the config asks for them)
+#: "optimum" (the rows from ``label_from`` on, when the config asks for them; each with its ``labelled`` flag)
 ChunkResult = tuple[int, dict[str, Arrays], dict]
 
 
@@ -46,6 +53,7 @@ class ChunkSolver:
         if problem is None:
             problem = ControlProblem(grid, n_threads=config.n_threads, freq_tolerance_hz=config.freq_tolerance_hz)
         self.problem = problem
+        self.config = config
         self.sampler = SnapshotSampler(problem)
         self.oracle = getattr(RedispatchOracle, config.oracle_preset)(problem) if config.oracle else None
         self.optimum = (optimum if optimum is not None else make_optimum(problem)) if config.optimum else None
@@ -78,15 +86,20 @@ class ChunkSolver:
             pf_iterations=sampler.stats.iterations,
             oracle_s=0.0,
             optimum_s=0.0,
+            oracle_rows=0,
+            optimum_rows=0,
         )
-        if self.oracle is not None and len(rows):
+        labels = (("oracle", self.oracle, oracle_arrays), ("optimum", self.optimum, optimum_arrays))
+        for name, solver, solve in labels:
+            if solver is None or not len(rows):
+                continue
             t = time.perf_counter()
-            parts["oracle"] = oracle_arrays(problem, self.oracle, batch, rows)
-            stats["oracle_s"] = time.perf_counter() - t
-        if self.optimum is not None and len(rows):
-            t = time.perf_counter()
-            parts["optimum"] = optimum_arrays(problem, self.optimum, batch, rows)
-            stats["optimum_s"] = time.perf_counter() - t
+            labelled = self.config.labelled_rows(name, chunk)
+            index = np.flatnonzero(labelled)
+            solved = solve(problem, solver, batch, rows[index]) if len(index) else None
+            parts[name] = label_arrays(problem, name, labelled, solved)
+            stats[f"{name}_s"] = time.perf_counter() - t
+            stats[f"{name}_rows"] = int(labelled.sum())
         stats["labelled_rows"] = len(rows) if len(parts) > 1 else 0
         stats["seconds"] = time.perf_counter() - start
         return chunk.index, parts, stats

@@ -43,7 +43,10 @@ class DatasetConfig:
 
     ``oracle``: label the test split with the re-dispatch oracle (``oracle_preset``: "fast", the
     oracle's default, or "near_optimal", closer to the AC optimum for about 3x the time). ``optimum``:
-    label it with the AC-OPF optimum. ``oracle_train``: give the train split those labels too.
+    label it with the AC-OPF optimum. ``oracle_test_size`` / ``optimum_test_size``: label only the test
+    split's first rows so (None: every row; the others hold the label's ``labelled`` flag False, for
+    grids where a label is too slow for every test row). ``oracle_train``: give the train split those
+    labels too (all of its rows).
     ``n_workers`` processes, each solving its power flows on ``n_threads`` threads (neither changes
     the dataset). ``store_states`` None: store post-disturbance states for grids <= 500 buses.
     """
@@ -60,6 +63,8 @@ class DatasetConfig:
     oracle_train: bool = False
     n_threads: int = 1
     oracle_preset: str = "fast"
+    oracle_test_size: int | None = None
+    optimum_test_size: int | None = None
 
     def __post_init__(self):
         def integer(key: str, low: int) -> None:
@@ -96,6 +101,16 @@ class DatasetConfig:
             raise DatasetConfigError(
                 f"dataset config oracle_preset={self.oracle_preset!r}: must be one of {list(ORACLE_PRESETS)}"
             )
+        for name in EXTRA_LABELS:
+            key, size = f"{name}_test_size", getattr(self, f"{name}_test_size")
+            if size is None:
+                continue
+            if not getattr(self, name):
+                raise DatasetConfigError(f"dataset config {key}={size!r}: {name} is false, so no row gets that label")
+            if not isinstance(size, (int, np.integer)) or isinstance(size, bool) or not 1 <= size <= self.test_size:
+                raise DatasetConfigError(
+                    f"dataset config {key}={size!r}: must be an integer in [1, test_size={self.test_size}] or null"
+                )
         if self.oracle_train and not (self.oracle or self.optimum):
             raise DatasetConfigError(
                 "dataset config oracle_train=True: gives the train split the test split's oracle / optimum "
@@ -113,6 +128,14 @@ class DatasetConfig:
         """The labels the ``split`` ("train" or "test") rows get (an empty test split: none but the benchmark's)."""
         labelled = (split == "test" and self.test_size > 0) or (split == "train" and self.oracle_train)
         return ["benchmark"] + ([k for k in EXTRA_LABELS if getattr(self, k)] if labelled else [])
+
+    def labelled_rows(self, name: str, chunk: Chunk) -> np.ndarray:
+        """(chunk.size - chunk.label_from,) bool: which of ``chunk``'s rows from ``label_from`` on get label
+        ``name`` (all of them, but for the test rows past ``<name>_test_size``)."""
+        rows = np.arange(chunk.start + chunk.label_from, chunk.stop)
+        size = getattr(self, f"{name}_test_size")
+        n_train = self.n_snapshots - self.test_size
+        return (rows < n_train) | (size is None) | (rows < n_train + (size or 0))
 
 
 @dataclass(frozen=True)

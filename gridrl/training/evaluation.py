@@ -12,6 +12,7 @@ from tensordict import TensorDictBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from gridrl.envs import DEFAULT_ACTION_MODE, FrequencyControlEnv, check_action_mode, make_env
+from gridrl.scenarios.dataset import label_mask
 
 
 def hardware() -> str:
@@ -148,13 +149,16 @@ def reduction_share(loss: np.ndarray, bench_loss: np.ndarray, ref_loss: np.ndarr
 @dataclass(frozen=True)
 class References:
     """The test split's reference labels (N,) each: the benchmark's loss, the oracle's feasibility and loss,
-    and the AC-OPF optimum's when the split stores them (else None)."""
+    and the AC-OPF optimum's when the split stores them (else None). ``*_ok`` is False, and the loss NaN,
+    in the rows a label was not computed for; ``*_labelled`` says which those are."""
 
     bench_loss: np.ndarray
     oracle_ok: np.ndarray
     oracle_loss: np.ndarray
     optimum_ok: np.ndarray | None
     optimum_loss: np.ndarray | None
+    oracle_labelled: np.ndarray | None = None
+    optimum_labelled: np.ndarray | None = None
 
     @classmethod
     def of(cls, test) -> References | None:
@@ -162,12 +166,16 @@ class References:
         if "oracle" not in test.keys():
             return None
         has_optimum = "optimum" in test.keys()
+        oracle_labelled = label_mask(test, "oracle")
+        optimum_labelled = label_mask(test, "optimum") if has_optimum else None
         return cls(
             bench_loss=test["benchmark", "loss_mw"].numpy(),
-            oracle_ok=test["oracle", "feasible"].numpy(),
+            oracle_ok=test["oracle", "feasible"].numpy() & oracle_labelled,
             oracle_loss=test["oracle", "loss_mw"].numpy(),
-            optimum_ok=test["optimum", "feasible"].numpy() if has_optimum else None,
+            optimum_ok=test["optimum", "feasible"].numpy() & optimum_labelled if has_optimum else None,
             optimum_loss=test["optimum", "loss_mw"].numpy() if has_optimum else None,
+            oracle_labelled=oracle_labelled,
+            optimum_labelled=optimum_labelled,
         )
 
     @property
