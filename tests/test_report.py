@@ -55,9 +55,10 @@ def test_report_for_two_seeds_and_plain_sac(tmp_path):
     assert ensemble["overflow_where_reference_feasible"] == 0 and data["reference"] == "oracle"
     assert ensemble["success_rate"] >= oracle["success_rate"]
     assert sum(ensemble["decisions_by_source"].values()) == 30
-    # the safe agents' policies are saved with the report and build the ensemble in one call
+    # every agent's policy is saved with the report (no exported copies: export_policy makes them); the safe
+    # agents' build the ensemble in one call
     saved = sorted(p.name for p in (out / "policies").iterdir())
-    assert saved == ["ssac_seed1.pt", "ssac_seed2.pt"]  # no exported copies: export_policy makes them
+    assert saved == ["sac_seed1.pt", "ssac_seed1.pt", "ssac_seed2.pt"]
     from gridrl.deploy import EnsembleDecider
     from gridrl.grid import load_grid
     from gridrl.scenarios.problem import ControlProblem
@@ -92,15 +93,19 @@ def test_report_for_two_seeds_and_plain_sac(tmp_path):
         assert check["outcome_changes"] >= round(changed)
     ensemble16 = EnsembleDecider.from_report(ControlProblem(load_grid("ieee39")), out16)
     assert ensemble16.policies[0].meta["weights_dtype"] == "float16"
-    # the agents a report shipped, evaluated from the report folder (as on a split of one's own): the same rows
+    # the report made again from its folder alone (the run folders gone): the same rows, training figures and
+    # curves (the records its policy files keep), and the pure policy's figures, measured on this very split
     shipped = make_report([out], tmp_path / "shipped", command="pytest", save_policies=False)
     rows = {a["label"]: a for a in data["agents"]}
-    assert [a["label"] for a in shipped["agents"]] == ["ssac seed 1", "ssac seed 2"]
+    assert [a["label"] for a in shipped["agents"]] == ["sac seed 1", "ssac seed 1", "ssac seed 2"]
     for agent in shipped["agents"]:
-        for key in ("success_rate", "unsolved_frequency", "unsolved_flows", "mean_loss_diff_pct"):
-            assert agent[key] == rows[agent["label"]][key], key
-        assert agent["train_frames"] is None and agent["path"].endswith(".pt")
-    assert "fig4_training_return.png" not in shipped["figures"]
+        kept = ("success_rate", "unsolved_frequency", "unsolved_flows", "mean_loss_diff_pct", "optimum_share")
+        for key in kept + ("train_frames", "train_cost_cumulative", "lagrange_max", "train_command", "greedy"):
+            assert agent.get(key) == rows[agent["label"]].get(key), key
+        assert agent["train_frames"] > 0 and agent["path"].endswith(".pt")
+        assert agent.get("before_greedy") == rows[agent["label"]].get("before_greedy")
+    assert "before_greedy" in shipped["agents"][2] and "fig4_training_return.png" in shipped["figures"]
+    assert (tmp_path / "shipped" / "training_curves.csv").read_text() == (out / "training_curves.csv").read_text()
     assert shipped["baselines"][-1]["success_rate"] == ensemble["success_rate"]
     # on a split whose oracle labels cover its first 10 rows: the agents on all 30, the oracle on its 10
     from gridrl.scenarios.dataset import DatasetConfig, make_dataset
@@ -108,7 +113,8 @@ def test_report_for_two_seeds_and_plain_sac(tmp_path):
     config = DatasetConfig(n_snapshots=31, test_size=30, seed=3, oracle_test_size=10)
     make_dataset(load_grid("ieee39"), config, out_dir=tmp_path / "part10", progress=False)
     part = make_report([out], tmp_path / "part", dataset_path=tmp_path / "part10", save_policies=False)
-    assert [a["total_cases"] for a in part["agents"]] == [30, 30]
+    assert [a["total_cases"] for a in part["agents"]] == [30, 30, 30]
+    assert "before_greedy" not in part["agents"][2]  # measured on another split: not carried over
     assert part["baselines"][0]["total_cases"] == 30 and part["baselines"][1]["total_cases"] == 10
     assert "| Oracle (10 labelled snapshots) |" in (tmp_path / "part" / "report.md").read_text()
     # the ensemble with ranked validation: as safe, and said so in its row; a bad mode is refused before any work

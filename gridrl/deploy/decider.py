@@ -22,6 +22,7 @@ from gridrl.deploy.policy import (
     DeterministicPolicy,
     StackedPolicies,
     check_layout,
+    is_safe_agent,
     load_policy,
 )
 from gridrl.deploy.snapshot import Snapshot, SnapshotError
@@ -31,6 +32,7 @@ from gridrl.powerflow import PowerFlowInputs, PowerFlowResult
 from gridrl.scenarios.dataset import grid_fingerprint
 from gridrl.scenarios.oracle import RedispatchOracle
 from gridrl.scenarios.problem import ControlProblem, complex_voltage
+from gridrl.training.checkpoint import read_checkpoint
 
 
 def _shared_projections(policies: Sequence) -> list[int | None]:
@@ -235,10 +237,12 @@ class EnsembleDecider:
 
     @classmethod
     def from_report(cls, problem: ControlProblem, report_dir: str | Path, **kwargs) -> EnsembleDecider:
-        """From the policies a report saved (``<report_dir>/policies/*.pt``, e.g. ``docs/results/ieee39``)."""
+        """From the safe agents' policies a report saved (``<report_dir>/policies/*.pt``, e.g. ``docs/results/ieee39``;
+        plain SAC's, saved beside them so that the report can be made again, are left out: ``is_safe_agent``)."""
         paths = sorted(Path(report_dir, "policies").glob("*.pt"))
+        paths = [p for p in paths if is_safe_agent(read_checkpoint(p).get("meta", {}))]
         if not paths:
-            raise FileNotFoundError(f"{report_dir}/policies: no saved policies (*.pt) in it")
+            raise FileNotFoundError(f"{report_dir}/policies: no saved policies of safe agents (*.pt) in it")
         return cls.from_runs(problem, paths, **kwargs)
 
     def _propose(self, obs: np.ndarray) -> np.ndarray:

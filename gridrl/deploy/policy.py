@@ -258,6 +258,12 @@ def _with_shared(path: Path, state: dict) -> dict:
     return {**state, "actor": {**state["actor"], **{shared["prefix"] + k: v for k, v in tensors.items()}}}
 
 
+def is_safe_agent(meta: dict) -> bool:
+    """Whether a policy file's agent (its ``meta``) learned under the safety constraint (SSAC, with or without a
+    behaviour-cloning start): plain SAC's policies do not enter a validated ensemble."""
+    return str(meta.get("algo", "")).split("_")[0] != "sac"
+
+
 def read_policy_file(path: str | Path) -> tuple[Path, dict]:
     """The ``policy.pt`` that the training loop writes (a run folder or the file itself) and its content,
     with a shared observation projection (``share_projection``) put back in."""

@@ -4,7 +4,6 @@ stored benchmark, oracle and AC-OPF optimum labels (``baseline_rows``) and the v
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 
 import numpy as np
@@ -14,8 +13,8 @@ from omegaconf import OmegaConf
 from gridrl.deploy import EnsembleDecider, Snapshot, half_weights, policy_from_state, read_policy_file
 from gridrl.envs import action_mode_of, observation_vector
 from gridrl.powerflow import PowerFlowResult
-from gridrl.report.runs import RunFile, lagrange_trace, train_command
-from gridrl.scenarios.dataset import stored_result
+from gridrl.report.runs import RunFile, lagrange_trace, training_record
+from gridrl.scenarios.dataset import split_fingerprint, stored_result
 from gridrl.scenarios.problem import ControlProblem
 from gridrl.training.checkpoint import POLICY_BEFORE_GREEDY_FILE
 from gridrl.training.config import exploration_name
@@ -55,12 +54,14 @@ def snapshot_observations(problem: ControlProblem, snapshots) -> torch.Tensor:
 class AgentEvaluation:
     """One agent evaluated on the test split: its report ``row``, its ``per_snapshot`` outcomes
     (``evaluate_policy``'s), the ``policy`` as evaluated and the file ``state`` it came from (float16
-    weights when the report evaluates float16 policies)."""
+    weights when the report evaluates float16 policies) and its training ``record`` (``training_record``, with
+    ``before_greedy``'s figures and the split they were measured on), which a report saves with the policy."""
 
     row: dict
     per_snapshot: dict
     policy: object
     state: dict
+    record: dict
 
 
 def evaluate_agent(
@@ -70,8 +71,8 @@ def evaluate_agent(
     and the row says how their decisions (on ``observations``) and outcomes differ from the float32 policy's."""
     grid, path, state = problem.grid, run.path, run.state
     policy, meta = policy_from_state(state, path, problem)
-    result_path = run.run / "result.json"
-    trained = json.loads(result_path.read_text()) if result_path.is_file() else {}
+    record = training_record(run)
+    trained = record["result"]
     label = f"{meta['algo']} seed {meta['seed']}"
     run_cfg = OmegaConf.create(state["config"])
     env_cfg = run_cfg.env  # the run's own action mode and reward
@@ -109,32 +110,35 @@ def evaluate_agent(
         "greedy": trained.get("greedy"),  # the final greedy improvement's figures (conf/greedy/)
         "safe_exploration": exploration_name(run_cfg),
         "rejected_transitions": trained.get("rejected_transitions", 0),  # stored unexecuted (the DC screen)
-        **lagrange_trace(run.run),
-        "train_command": train_command(run.run),
+        **lagrange_trace(record["progress"]),
+        "train_command": record["train_command"],
         **({"float16_vs_float32": half_check} if half else {}),
-        **before_greedy(run, problem, test, ref, env_cfg),
     }
-    return AgentEvaluation(row=row, per_snapshot=snap, policy=policy, state=state)
+    pure = before_greedy(run, record, problem, test, ref, env_cfg)
+    if pure is not None:
+        row["before_greedy"] = pure
+        record = {**record, "before_greedy": {"split": split_fingerprint(test), "row": pure}}
+    return AgentEvaluation(row=row, per_snapshot=snap, policy=policy, state=state, record=record)
 
 
-def before_greedy(run: RunFile, problem: ControlProblem, test, ref: References, env_cfg) -> dict:
-    """``{"before_greedy": ...}``: the run's policy as its training left it before the greedy step
+def before_greedy(run: RunFile, record: dict, problem: ControlProblem, test, ref: References, env_cfg) -> dict | None:
+    """The ``before_greedy`` figures of ``run``: its policy as its training left it before the greedy step
     (``policy_before_greedy.pt``, float32) on the same split, so that pure SSAC stands beside the improved
-    policy; {} for a run without a greedy step or a saved policy."""
+    policy; for a saved policy file, the figures its ``record`` kept when they were measured on this very split
+    (``split_fingerprint``); None otherwise (no greedy step, or no such policy or figures)."""
     path = run.run / POLICY_BEFORE_GREEDY_FILE
     if not path.is_file():
-        return {}
+        kept = record.get("before_greedy")
+        return dict(kept["row"]) if kept and kept["split"] == split_fingerprint(test) else None
     _, state = read_policy_file(path)
     ev = evaluate_policy(PlainActor(policy_from_state(state, path, problem)[0]), problem.grid, problem, test, env_cfg)
     snap = ev.pop("per_snapshot")
     return {
-        "before_greedy": {
-            "success_rate": ev["success_rate"],
-            "unsolved_frequency": ev["unsolved_frequency"],
-            "unsolved_flows": ev["unsolved_flows"],
-            "mean_loss_diff_pct": ev["mean_loss_diff_pct"],
-            **ref.shares(snap["loss_mw"], snap["solved"]),
-        }
+        "success_rate": ev["success_rate"],
+        "unsolved_frequency": ev["unsolved_frequency"],
+        "unsolved_flows": ev["unsolved_flows"],
+        "mean_loss_diff_pct": ev["mean_loss_diff_pct"],
+        **ref.shares(snap["loss_mw"], snap["solved"]),
     }
 
 

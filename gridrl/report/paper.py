@@ -15,6 +15,7 @@ from pathlib import Path
 
 from omegaconf import DictConfig, OmegaConf
 
+from gridrl.deploy import is_safe_agent
 from gridrl.deploy.decider import VALIDATION_MODES
 from gridrl.errors import InputError
 from gridrl.report.evaluation import (
@@ -132,7 +133,7 @@ def make_report(
     evaluations = [evaluate_agent(run, problem, test, ref, observations, half) for run in runs]
     agents = [e.row for e in evaluations]
     per = {e.row["label"]: e.per_snapshot for e in evaluations}
-    safe = [(run, e) for run, e in zip(runs, evaluations) if e.row["algo"] != "sac"]
+    safe = [e for e in evaluations if is_safe_agent(e.state["meta"])]
 
     baselines = baseline_rows(problem, test, ref)
     oracle_diff = ref.loss_diff_pct(ref.oracle_loss, ref.oracle_ok)
@@ -142,16 +143,17 @@ def make_report(
     oracle_label, oracle_counts = labelled_overflow_counts(test)
     counts[oracle_label] = oracle_counts
     if ensemble and safe:
-        validated = evaluate_ensemble(problem, [e.policy for _, e in safe], test, ref, ensemble_validation)
+        validated = evaluate_ensemble(problem, [e.policy for e in safe], test, ref, ensemble_validation)
         counts["Validated ensemble"] = validated.overflow_counts
         baselines.append(validated.row)
 
-    curves = training_curves(agents)
+    records = [e.record for e in evaluations]
+    curves = training_curves(agents, records)
     out_dir.mkdir(parents=True, exist_ok=True)  # only now: refused input leaves no folder behind
     figures = paper_figures(out_dir, agents, curves, per, oracle_diff, optimum_diff)
     if save_policies:
-        _save_policies(out_dir / "policies", [(e.row, (run.path, e.state)) for run, e in safe])
-    write_training_log(out_dir / "training_curves.csv", agents)
+        _save_policies(out_dir / "policies", evaluations)
+    write_training_log(out_dir / "training_curves.csv", agents, records)
     if lambda_cost_figure(out_dir / "training_curves.csv", out_dir / LAMBDA_COST_FIGURE):
         figures.append(LAMBDA_COST_FIGURE)
     for agent in agents:

@@ -1,9 +1,12 @@
 """The runs a report evaluates and what their training left behind: the policy files found under the given
-paths, each run's periodic evaluations (``progress.csv``), and the train command of a Hydra run."""
+paths and each run's training record (``training_record``: its final figures, its periodic evaluations and the
+train command of a Hydra run), read from the run folder or, for a policy file a report saved, from the record the
+report kept in it."""
 
 from __future__ import annotations
 
 import csv
+import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -30,7 +33,7 @@ TRAINING_LOG_FIELDS = (
 def find_runs(paths: list[str | Path]) -> list[Path]:
     """What ``make_report`` evaluates under each path: a training run folder (holding ``policy.pt``), a Hydra
     multirun folder of them, or saved policies (a ``.pt`` file, a folder of them, or a report folder with its
-    ``policies/``: the agents a report shipped, evaluated on another split; no training figures then)."""
+    ``policies/``: the agents a report saved, with the training records it kept in their files)."""
     runs: list[Path] = []
     for path in map(Path, paths):
         if (path / "policy.pt").is_file() or (path.is_file() and path.suffix == ".pt"):
@@ -77,14 +80,49 @@ def train_command(run: Path) -> str | None:
     return line.replace(f"{Path.cwd()}/", "")
 
 
-def lagrange_trace(run: Path) -> dict:
-    """The multiplier over a run's periodic evaluations (``progress.csv``): ``lagrange_max`` and
-    ``lagrange_final``, and ``lagrange_left_zero`` (whether it ever rose above 0); {} without the file."""
-    path = Path(run) / "progress.csv"
-    if not path.is_file():
-        return {}
-    with open(path) as f:
-        values = [float(r["lagrange"]) for r in csv.DictReader(f) if r.get("lagrange")]
+#: the final figures of a run (its ``result.json``) that a report shows and keeps in the policy files it saves
+RESULT_KEYS = (
+    "train_cost_cumulative",
+    "train_frames",
+    "train_seconds",
+    "peak_rss_mb",
+    "greedy",
+    "rejected_transitions",
+)
+#: the columns of a run's periodic evaluations (``progress.csv``) a report keeps
+PROGRESS_KEYS = TRAINING_LOG_FIELDS[2:]
+
+
+def _number(text: str | None) -> int | float | None:
+    """A progress.csv cell as a number (an integer where written as one), None where empty."""
+    if text in ("", None):
+        return None
+    return int(text) if text.lstrip("-").isdigit() else float(text)
+
+
+def training_record(run: RunFile) -> dict:
+    """What ``run``'s training left behind: ``result`` (``RESULT_KEYS`` of its ``result.json``), ``progress``
+    (its periodic evaluations, ``PROGRESS_KEYS`` as numbers) and ``train_command``; read from a run folder, or
+    for a policy file from the ``training`` record a report saved in it (empty where there is neither)."""
+    if run.run.is_file():
+        return {"result": {}, "progress": [], "train_command": None, **run.state.get("training", {})}
+    result_path, progress_path = run.run / "result.json", run.run / "progress.csv"
+    result = json.loads(result_path.read_text()) if result_path.is_file() else {}
+    progress = []
+    if progress_path.is_file():
+        with open(progress_path) as f:
+            progress = [{k: _number(r.get(k)) for k in PROGRESS_KEYS} for r in csv.DictReader(f)]
+    return {
+        "result": {k: result[k] for k in RESULT_KEYS if k in result},
+        "progress": progress,
+        "train_command": train_command(run.run),
+    }
+
+
+def lagrange_trace(progress: list[dict]) -> dict:
+    """The multiplier over a run's periodic evaluations (``training_record``'s ``progress``): ``lagrange_max``
+    and ``lagrange_final``, and ``lagrange_left_zero`` (whether it ever rose above 0); {} without any."""
+    values = [r["lagrange"] for r in progress if r.get("lagrange") is not None]
     if not values:
         return {}
     return {"lagrange_max": max(values), "lagrange_final": values[-1], "lagrange_left_zero": max(values) > 0.0}
@@ -99,15 +137,14 @@ class TrainingCurve:
     returns: np.ndarray
 
 
-def training_curves(agents: list[dict]) -> dict[str, TrainingCurve]:
-    """Per algo: frames and the eval_return of every seed (progress.csv), aligned on common frames."""
+def training_curves(agents: list[dict], records: list[dict]) -> dict[str, TrainingCurve]:
+    """Per algo: frames and the eval_return of every seed (the ``records``' progress, one per agent), aligned
+    on common frames."""
     seeds: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {}
-    for agent in agents:
-        path = Path(agent["path"]) / "progress.csv"
-        if not path.is_file():
+    for agent, record in zip(agents, records):
+        rows = [r for r in record.get("progress", []) if r.get("eval_return") is not None]
+        if not rows:
             continue
-        with open(path) as f:
-            rows = [r for r in csv.DictReader(f) if r.get("eval_return")]
         frames = np.array([int(r["frames"]) for r in rows])
         values = np.array([float(r["eval_return"]) for r in rows])
         seeds.setdefault(agent["algo"], []).append((frames, values))
@@ -118,14 +155,12 @@ def training_curves(agents: list[dict]) -> dict[str, TrainingCurve]:
     return curves
 
 
-def write_training_log(path: Path, agents: list[dict]) -> None:
-    """Every run's periodic evaluations (progress.csv) in one file, tagged with algo and seed."""
+def write_training_log(path: Path, agents: list[dict], records: list[dict]) -> None:
+    """Every run's periodic evaluations (the ``records``' progress, one per agent) in one file, tagged with algo
+    and seed."""
     with open(path, "w", newline="") as out:
         writer = csv.DictWriter(out, fieldnames=TRAINING_LOG_FIELDS, extrasaction="ignore")
         writer.writeheader()
-        for agent in agents:
-            progress = Path(agent["path"]) / "progress.csv"
-            if progress.is_file():
-                with open(progress) as f:
-                    for row in csv.DictReader(f):
-                        writer.writerow({**row, "algo": agent["algo"], "seed": agent["seed"]})
+        for agent, record in zip(agents, records):
+            for row in record.get("progress", []):
+                writer.writerow({**row, "algo": agent["algo"], "seed": agent["seed"]})

@@ -29,6 +29,7 @@ saving and loading the splits in ``dataset_store`` (every public name re-exporte
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import logging
 import os
@@ -113,6 +114,7 @@ __all__ = [
     "overflow_table",
     "result_from_arrays",
     "save_dataset",
+    "split_fingerprint",
     "stored_result",
     "to_tensordict",
     "work_dir_of",
@@ -285,6 +287,34 @@ def make_dataset(
     os.replace(tmp, out_dir)
     shutil.rmtree(work_dir)
     return load_dataset(out_dir)
+
+
+#: the fields of a split that ``split_fingerprint`` hashes: its snapshots and their reference labels
+SPLIT_IDENTITY_FIELDS = (
+    ("load_p_mw",),
+    ("load_q_mvar",),
+    ("gen_setpoint_mw",),
+    ("hvdc_p_mw",),
+    ("branch_outage",),
+    ("blocked_hvdc",),
+    ("benchmark", "loss_mw"),
+    ("oracle", "feasible"),
+    ("oracle", "loss_mw"),
+    ("optimum", "feasible"),
+    ("optimum", "loss_mw"),
+)
+
+
+def split_fingerprint(split: TensorDict) -> str:
+    """Hash of a split's snapshots and reference labels (``SPLIT_IDENTITY_FIELDS`` it has): figures measured on
+    one split are that split's only."""
+    h = hashlib.sha256(str(split.batch_size[0]).encode())
+    for key in SPLIT_IDENTITY_FIELDS:
+        value = split.get(key, None)
+        if value is not None:
+            h.update(repr(key).encode())
+            h.update(np.ascontiguousarray(value.numpy()).tobytes())
+    return h.hexdigest()[:16]
 
 
 def overflow_table(rows: dict[str, np.ndarray], max_count: int | None = None) -> str:
