@@ -377,7 +377,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--grids", default="ieee39,ieee118,activsg2000,case4661", help="comma-separated grid names")
     ap.add_argument("--seconds", type=float, default=3.0, help="seconds per throughput measurement")
     ap.add_argument("--snapshots", type=int, default=8, help="sampled snapshots for oracle, optimum and decisions")
-    ap.add_argument("--out", type=Path, default=ROOT / "docs" / "benchmarks" / "grid_size.md", help="markdown table")
+    ap.add_argument("--out", type=Path, default=ROOT / "docs" / "scaling" / "grid_size.md", help="markdown table")
     args = ap.parse_args(argv)
     if args.snapshots <= 0 or args.seconds <= 0:
         ap.error("--snapshots and --seconds must be positive")
