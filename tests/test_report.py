@@ -107,6 +107,22 @@ def test_report_for_two_seeds_and_plain_sac(tmp_path):
     assert "before_greedy" in shipped["agents"][2] and "fig4_training_return.png" in shipped["figures"]
     assert (tmp_path / "shipped" / "training_curves.csv").read_text() == (out / "training_curves.csv").read_text()
     assert shipped["baselines"][-1]["success_rate"] == ensemble["success_rate"]
+    # a report whose policy files keep no record (as saved before they did): the record comes from its report.json
+    # and training_curves.csv, the figures before the greedy step only where its baselines are this split's
+    import shutil
+
+    from gridrl.training.checkpoint import read_checkpoint, save_checkpoint
+
+    legacy = tmp_path / "legacy"
+    shutil.copytree(out, legacy)
+    for file in (legacy / "policies").glob("*.pt"):
+        bare = read_checkpoint(file)
+        bare.pop("training")
+        save_checkpoint(file, bare)
+    again = make_report([legacy], tmp_path / "legacy_again", command="pytest", save_policies=False)
+    for agent in again["agents"]:
+        for key in ("train_frames", "train_cost_cumulative", "lagrange_max", "train_command", "before_greedy"):
+            assert agent.get(key) == rows[agent["label"]].get(key), key
     # on a split whose oracle labels cover its first 10 rows: the agents on all 30, the oracle on its 10
     from gridrl.scenarios.dataset import DatasetConfig, make_dataset
 
@@ -115,6 +131,8 @@ def test_report_for_two_seeds_and_plain_sac(tmp_path):
     part = make_report([out], tmp_path / "part", dataset_path=tmp_path / "part10", save_policies=False)
     assert [a["total_cases"] for a in part["agents"]] == [30, 30, 30]
     assert "before_greedy" not in part["agents"][2]  # measured on another split: not carried over
+    part = make_report([legacy], tmp_path / "legacy_part", dataset_path=tmp_path / "part10", save_policies=False)
+    assert "before_greedy" not in part["agents"][2] and part["agents"][2]["train_frames"] > 0
     assert part["baselines"][0]["total_cases"] == 30 and part["baselines"][1]["total_cases"] == 10
     assert "| Oracle (10 labelled snapshots) |" in (tmp_path / "part" / "report.md").read_text()
     # the ensemble with ranked validation: as safe, and said so in its row; a bad mode is refused before any work

@@ -13,7 +13,7 @@ from omegaconf import OmegaConf
 from gridrl.deploy import EnsembleDecider, Snapshot, half_weights, policy_from_state, read_policy_file
 from gridrl.envs import action_mode_of, observation_vector
 from gridrl.powerflow import PowerFlowResult
-from gridrl.report.runs import RunFile, lagrange_trace, training_record
+from gridrl.report.runs import RunFile, baseline_identity, lagrange_trace, training_record
 from gridrl.scenarios.dataset import split_fingerprint, stored_result
 from gridrl.scenarios.problem import ControlProblem
 from gridrl.training.checkpoint import POLICY_BEFORE_GREEDY_FILE
@@ -129,7 +129,7 @@ def before_greedy(run: RunFile, record: dict, problem: ControlProblem, test, ref
     path = run.run / POLICY_BEFORE_GREEDY_FILE
     if not path.is_file():
         kept = record.get("before_greedy")
-        return dict(kept["row"]) if kept and kept["split"] == split_fingerprint(test) else None
+        return dict(kept["row"]) if kept and kept.get("split") == split_fingerprint(test) else None
     _, state = read_policy_file(path)
     ev = evaluate_policy(PlainActor(policy_from_state(state, path, problem)[0]), problem.grid, problem, test, env_cfg)
     snap = ev.pop("per_snapshot")
@@ -140,6 +140,17 @@ def before_greedy(run: RunFile, record: dict, problem: ControlProblem, test, ref
         "mean_loss_diff_pct": ev["mean_loss_diff_pct"],
         **ref.shares(snap["loss_mw"], snap["solved"]),
     }
+
+
+def adopt_report_figures(evaluations: list[AgentEvaluation], baselines: list[dict], test) -> None:
+    """For agents read from the policy files of a report made before those kept their records: their figures
+    before the greedy step from that report, when its baseline rows are this split's (``baseline_identity``)."""
+    for e in evaluations:
+        kept = e.record.get("before_greedy")
+        if kept and "baselines" in kept and "before_greedy" not in e.row:
+            if kept["baselines"] == baseline_identity(baselines):
+                e.row["before_greedy"] = dict(kept["row"])
+                e.record["before_greedy"] = {"split": split_fingerprint(test), "row": dict(kept["row"])}
 
 
 def _labelled_rows(problem: ControlProblem, test, name: str, labelled: np.ndarray, ok: np.ndarray) -> dict:

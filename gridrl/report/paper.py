@@ -20,6 +20,7 @@ from gridrl.deploy.decider import VALIDATION_MODES
 from gridrl.errors import InputError
 from gridrl.report.evaluation import (
     References,
+    adopt_report_figures,
     baseline_rows,
     evaluate_agent,
     evaluate_ensemble,
@@ -136,6 +137,7 @@ def make_report(
     safe = [e for e in evaluations if is_safe_agent(e.state["meta"])]
 
     baselines = baseline_rows(problem, test, ref)
+    adopt_report_figures(evaluations, baselines, test)
     oracle_diff = ref.loss_diff_pct(ref.oracle_loss, ref.oracle_ok)
     optimum_diff = ref.loss_diff_pct(ref.optimum_loss, ref.optimum_ok) if ref.has_optimum else None
     counts = {"Benchmark": test["benchmark", "overflow_count"].numpy()}

@@ -103,9 +103,11 @@ def _number(text: str | None) -> int | float | None:
 def training_record(run: RunFile) -> dict:
     """What ``run``'s training left behind: ``result`` (``RESULT_KEYS`` of its ``result.json``), ``progress``
     (its periodic evaluations, ``PROGRESS_KEYS`` as numbers) and ``train_command``; read from a run folder, or
-    for a policy file from the ``training`` record a report saved in it (empty where there is neither)."""
+    for a policy file from the ``training`` record a report saved in it, or from the report it lies in
+    (``_report_record``); empty where there is none of these."""
     if run.run.is_file():
-        return {"result": {}, "progress": [], "train_command": None, **run.state.get("training", {})}
+        saved = run.state.get("training") or _report_record(run)
+        return {"result": {}, "progress": [], "train_command": None, **saved}
     result_path, progress_path = run.run / "result.json", run.run / "progress.csv"
     result = json.loads(result_path.read_text()) if result_path.is_file() else {}
     progress = []
@@ -117,6 +119,40 @@ def training_record(run: RunFile) -> dict:
         "progress": progress,
         "train_command": train_command(run.run),
     }
+
+
+def baseline_identity(baselines: list[dict]) -> list[list]:
+    """What identifies the split a report's figures were measured on, in its baseline rows (the benchmark's, the
+    oracle's and the optimum's counts and mean loss differences: sums over every snapshot and its labels)."""
+    keys = ("label", "total_cases", "success_rate", "unsolved_frequency", "unsolved_flows", "mean_loss_diff_pct")
+    return [[row.get(k) for k in keys] for row in baselines if not row["label"].startswith("validated ensemble")]
+
+
+def _report_record(run: RunFile) -> dict:
+    """The training record of a policy file saved by a report before its files kept one: the agent's row in that
+    report's ``report.json`` and its rows of ``training_curves.csv`` (algo and seed matched), its figures before the
+    greedy step with the report's ``baseline_identity``; {} for a file outside a report or without a row there."""
+    report_dir = run.run.parent.parent
+    if run.run.parent.name != "policies" or not (report_dir / "report.json").is_file():
+        return {}
+    report = json.loads((report_dir / "report.json").read_text())
+    meta = run.state["meta"]
+    row = next((a for a in report["agents"] if (a["algo"], a["seed"]) == (meta["algo"], meta["seed"])), None)
+    if row is None:
+        return {}
+    progress = []
+    if (report_dir / "training_curves.csv").is_file():
+        with open(report_dir / "training_curves.csv") as f:
+            mine = [r for r in csv.DictReader(f) if (r["algo"], r["seed"]) == (str(meta["algo"]), str(meta["seed"]))]
+        progress = [{k: _number(r.get(k)) for k in PROGRESS_KEYS} for r in mine]
+    record = {
+        "result": {k: row[k] for k in RESULT_KEYS if row.get(k) is not None},
+        "progress": progress,
+        "train_command": row.get("train_command"),
+    }
+    if "before_greedy" in row:
+        record["before_greedy"] = {"baselines": baseline_identity(report["baselines"]), "row": row["before_greedy"]}
+    return record
 
 
 def lagrange_trace(progress: list[dict]) -> dict:
