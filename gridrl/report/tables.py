@@ -88,6 +88,14 @@ def _training_lines(train: list[dict]) -> list[str]:
     return lines
 
 
+#: the paper's own figures (Zhou et al., Tables II and III, Fig. 6), printed beside every report's
+PAPER_FIGURES = (
+    "The paper's own figures (East China grid, 4,463 buses, five SSAC agents on 20,000 test snapshots): success "
+    "99.57-100 % per agent, eq. 23 loss improvement against its proportional benchmark 1.826-3.071 % on average, "
+    "decisions under 20 ms (the policy alone); its benchmark overflows on every test snapshot (1 to 3 elements)."
+)
+
+
 def report_markdown(report: dict, counts: dict) -> str:
     """``report.md`` of a report dict (``make_report``'s) and Table III's overflow counts per decision maker
     (name -> (N,) counts)."""
@@ -102,6 +110,8 @@ def report_markdown(report: dict, counts: dict) -> str:
         "## Table II: testing results",
         "",
         table_ii(report["agents"] + report["baselines"]),
+        "",
+        PAPER_FIGURES,
     ]
     ens = [b for b in report["baselines"] if "decisions_by_source" in b]
     if ens:
