@@ -79,16 +79,7 @@ def main() -> None:
         grid = load_grid(name)
         problem = ControlProblem(grid)
         batch = SnapshotSampler(problem).sample(args.snapshots, np.random.default_rng(0))
-        snaps = [
-            Snapshot(
-                batch.gen_setpoint_mw[i],
-                batch.load_p_mw[i],
-                batch.load_q_mvar[i],
-                batch.hvdc_p_mw[i],
-                int(batch.branch_outage[i]),
-            )
-            for i in range(args.snapshots)
-        ]
+        snaps = [Snapshot.from_batch(batch, i) for i in range(args.snapshots)]
         posts = [batch.post.rows(slice(i, i + 1)) for i in range(args.snapshots)]
         model, v0 = problem.engine.model, problem.engine.v_init
         raw = time_calls(lambda: model.ac_pf(v0.copy(), 20, 1e-8), max(args.repeats // 4, 20))

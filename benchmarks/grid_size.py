@@ -285,16 +285,7 @@ def decision_p99_ms(cfg, problem: ControlProblem, batch, n: int, seconds: float)
     """p99 ms of a validated decision (observation + policies + AC validation), the post state passed in."""
     policies = ensemble_policies(cfg, problem.grid, observation_size(problem.grid))
     decider = EnsembleDecider(problem, policies, fallback="benchmark", validation_threads=1)
-    snaps = [
-        Snapshot(
-            batch.gen_setpoint_mw[i],
-            batch.load_p_mw[i],
-            batch.load_q_mvar[i],
-            batch.hvdc_p_mw[i],
-            int(batch.branch_outage[i]),
-        )
-        for i in range(n)
-    ]
+    snaps = [Snapshot.from_batch(batch, i) for i in range(n)]
     posts = [batch.post.rows(slice(i, i + 1)) for i in range(n)]
     times, start, r = [], time.perf_counter(), 0
     with torch.no_grad():

@@ -68,13 +68,7 @@ def _snapshots(problem, n=8, seed=3):
     batch = SnapshotSampler(problem).sample(n, np.random.default_rng(seed))
     rows = []
     for i in range(n):
-        snap = Snapshot(
-            gen_setpoint_mw=batch.gen_setpoint_mw[i],
-            load_p_mw=batch.load_p_mw[i],
-            load_q_mvar=batch.load_q_mvar[i],
-            hvdc_p_mw=batch.hvdc_p_mw[i],
-            branch_outage=int(batch.branch_outage[i]),
-        )
+        snap = Snapshot.from_batch(batch, i)
         post = batch.post.rows(slice(i, i + 1))
         rows.append((snap, batch.pre_hvdc_p_mw[i], float(batch.lost_mw[i]), post, batch.benchmark_setpoint_mw[i]))
     return rows

@@ -107,6 +107,18 @@ class Snapshot:
         outage = get("branch_outage")
         return cls(**values, branch_outage=-1 if outage is None else outage)
 
+    @classmethod
+    def from_batch(cls, batch, i: int) -> Snapshot:
+        """Row ``i`` of a ``SnapshotBatch`` (``SnapshotSampler.sample``'s): the setpoints before the re-dispatch,
+        the loads, the HVDC infeeds after the block and the outage."""
+        return cls(
+            gen_setpoint_mw=batch.gen_setpoint_mw[i],
+            load_p_mw=batch.load_p_mw[i],
+            load_q_mvar=batch.load_q_mvar[i],
+            hvdc_p_mw=batch.hvdc_p_mw[i],
+            branch_outage=int(batch.branch_outage[i]),
+        )
+
     def validate(self, grid: Grid) -> None:
         """Refuse (``SnapshotError``) what is not an operating point of ``grid``: a wrong shape, a
         non-finite value, an in-service unit's setpoint outside [Pmin, Pmax] (``LIMIT_TOLERANCE_MW`` of
