@@ -157,3 +157,45 @@ def test_dc_state_survives_the_observation_projection(tmp_path, ieee118):
     result = train(cfg, tmp_path / "run")
     assert np.isfinite(result["mean_return"]) and result["dropped_nonfinite_transitions"] == 0
     assert result["greedy"]["updates"] >= 8
+
+
+def test_outage_factors_give_the_outage_networks_ptdf_and_predict_the_ac_flows(ieee118):
+    """With a branch out, the monitored PTDF corrected by its outage distribution factors is the outaged network's
+    (to round-off); on 200 sampled snapshots each with an outage, the predicted loadings after random re-dispatches
+    follow the AC power flow closer than the intact network's PTDF does (about half the error where the outage
+    moves flow onto a monitored element), and the state names the outaged branch."""
+    import dataclasses
+
+    from gridrl.envs.features import outage_factors
+    from gridrl.scenarios.oracle import monitored_ptdf
+
+    grid, problem = ieee118
+    rows = grid.outage_candidate_rows()
+    factors = outage_factors(problem, rows[:12])
+    intact = monitored_ptdf(problem)[:, grid.gen_bus]
+    for i, k in enumerate(rows[:12], start=1):
+        assert factors["outage_index"][k + 1] == i
+        outaged = monitored_ptdf(problem, outage=int(k))[:, grid.gen_bus]
+        corrected = intact + np.outer(factors["outage_lodf"][i], factors["outage_ptdf"][i])
+        np.testing.assert_allclose(corrected, outaged, atol=1e-9)
+    assert factors["outage_index"][0] == 0 and not factors["outage_lodf"][0].any()
+
+    n = 200
+    scenario = dataclasses.replace(grid.scenario, line_outage_probability=1.0)
+    with_outages = ControlProblem(dataclasses.replace(grid, scenario=scenario))
+    env = FrequencyControlEnv(with_outages.grid, batch_size=(n,), seed=5, problem=with_outages)
+    td = env.reset()
+    assert (env._outage >= 0).all()
+    aware, blind = ActionConsequences(with_outages), ActionConsequences(problem)
+    state = aware.state(td["observation"])
+    np.testing.assert_array_equal(state[:, -1].numpy(), env._outage)
+    act = torch.as_tensor(np.random.default_rng(1).uniform(-1.0, 1.0, (n, grid.n_plant)), dtype=torch.float32)
+    td["action"] = act
+    loading = env.step(td)["next", "monitored_loading_frac"].double().numpy()
+    aware_error = np.abs(aware.loading_frac(state, act).double().numpy() - loading)
+    blind_error = np.abs(blind.loading_frac(state, act).double().numpy() - loading)
+    # where the outage moves flow onto a monitored element (|LODF| > 0.1) the outage's PTDF is much the better
+    affected = aware.outage_lodf[aware.outage_index[env._outage + 1]].abs().numpy() > 0.1
+    assert affected.sum() >= 50
+    assert aware_error[affected].mean() < 0.75 * blind_error[affected].mean()
+    assert aware_error.mean() < blind_error.mean() and aware_error.mean() < 0.05

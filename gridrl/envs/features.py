@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 import torch
-from scipy.sparse import identity
+from scipy.sparse import csr_matrix, identity
 from torch import nn
 
 from gridrl.envs.frequency_env import ACTION_MODES, observation_size
@@ -48,14 +48,15 @@ def observation_slices(grid) -> dict[str, slice]:
 def dc_state_slices(n_gen: int, n_monitored: int) -> dict[str, slice]:
     """Where each quantity of ``ActionConsequences.state`` sits: the units' outputs (MW), the imbalance primary
     response covers (MW), every monitored element's flow (MW, as ``ControlProblem.monitored_flow_mw``), the
-    signed P_from of each tie's branch (MW; 0 for flowgates) and the losses' gradient in the units' outputs (MW
-    per MW)."""
+    signed P_from of each tie's branch (MW; 0 for flowgates), the losses' gradient in the units' outputs (MW
+    per MW) and the branch row out of service (-1: none)."""
     widths = (
         ("gen_p_mw", n_gen),
         ("imbalance_mw", 1),
         ("monitored_flow_mw", n_monitored),
         ("tie_p_mw", n_monitored),
         ("loss_gradient", n_gen),
+        ("branch_outage", 1),
     )
     return _layout(widths)
 
@@ -69,6 +70,29 @@ def _layout(widths: tuple[tuple[str, int], ...]) -> dict[str, slice]:
     return out
 
 
+def outage_factors(problem: ControlProblem, rows) -> dict[str, np.ndarray]:
+    """The DC model of single-branch outages, for the branch rows ``rows``: ``outage_ptdf`` (len(rows) + 1, n_gen),
+    each branch's PTDF in the units' injections; ``outage_lodf`` (len(rows) + 1, n_monitored), how much of a
+    branch's flow lands on each monitored quantity when it goes out (LODF_mk = PTDF_m,fk-tk / (1 - PTDF_k,fk-tk));
+    row 0 of both is zero (no outage); ``outage_index`` (n_branch + 1,), a state's ``branch_outage`` + 1 -> its
+    row (0 for none and for branches not in ``rows``). The monitored PTDF with branch k out is then
+    ``mon_ptdf + outer(outage_lodf[k], outage_ptdf[k])``, what ``monitored_ptdf(problem, outage=k)`` solves."""
+    g, rows = problem.grid, np.asarray(rows, dtype=np.int64)
+    index = np.zeros(g.n_branch + 1, dtype=np.int64)
+    index[rows + 1] = np.arange(1, len(rows) + 1)
+    ptdf = np.zeros((len(rows) + 1, g.n_gen))
+    lodf = np.zeros((len(rows) + 1, g.n_monitored))
+    if len(rows):
+        select = csr_matrix((np.ones(len(rows)), (np.arange(len(rows)), rows)), shape=(len(rows), g.n_branch))
+        branch = monitored_ptdf(problem, branch_weights=select)  # (len(rows), n_bus)
+        monitored = monitored_ptdf(problem)  # (n_monitored, n_bus)
+        f, t = g.branch_from_bus[rows], g.branch_to_bus[rows]
+        self_share = branch[np.arange(len(rows)), f] - branch[np.arange(len(rows)), t]  # (len(rows),)
+        lodf[1:] = (monitored[:, f] - monitored[:, t]).T / (1.0 - self_share)[:, None]
+        ptdf[1:] = branch[:, g.gen_bus]
+    return {"outage_ptdf": ptdf, "outage_lodf": lodf, "outage_index": index}
+
+
 class ActionConsequences(nn.Module):
     """(B, n_monitored + 1) features of (B, state_size) DC states (``state`` of raw observations) and
     (B, n_actions) actions in [-1, 1].
@@ -76,10 +100,13 @@ class ActionConsequences(nn.Module):
     Columns: the DC-predicted loading of every monitored element after the action minus 1 (0 at the limit),
     then the predicted change in losses in units of 100 MW. The setpoints before primary response are
     recovered from the observed outputs and the droop shares, eq. 18 (and, in ``benchmark_residual`` mode,
-    the proportional cover of what it leaves) gives the new ones, and the DC PTDF of the intact network
-    moves the observed flows by the change of every unit's output. Ties count |P_from|, flowgates the signed
-    sum, as ``ControlProblem.monitored_flow_mw``. Grids with controllable loads are refused (the observation
-    does not carry the load a shed share applies to).
+    the proportional cover of what it leaves) gives the new ones, and the DC PTDF of the network the state was
+    solved on moves the observed flows by the change of every unit's output: the intact network's, or with a
+    branch out of service (the branch an observation shows without any flow) the intact PTDF corrected by that
+    branch's outage distribution factors, for the grid's outage candidates when its scenarios take branches
+    out (``scenario.line_outage_probability`` > 0); the loss terms keep the intact network's sensitivities.
+    Ties count |P_from|, flowgates the signed sum, as ``ControlProblem.monitored_flow_mw``. Grids with
+    controllable loads are refused (the observation does not carry the load a shed share applies to).
     """
 
     def __init__(self, problem: ControlProblem, action_mode: str = "benchmark_residual"):
@@ -120,6 +147,8 @@ class ActionConsequences(nn.Module):
             # (n_gen, n_gen) MW of losses per MW^2 of the units' moves: PTDF^T diag(r) PTDF / base
             "loss_hessian": branch_ptdf.T @ (r_pu[:, None] * branch_ptdf) / float(g.base_mva),
         }
+        buffers.update(outage_factors(problem, g.outage_candidate_rows() if g.scenario.line_outage_probability else []))
+        buffers["in_service"] = g.branch_in_service
         for name, value in buffers.items():
             value = np.ascontiguousarray(value)  # Ray's weight sync sends contiguous tensors only
             dtype = torch.long if value.dtype.kind in "iu" else torch.bool if value.dtype == bool else torch.float32
@@ -132,7 +161,7 @@ class ActionConsequences(nn.Module):
     @property
     def state_size(self) -> int:
         """Width of ``state``'s output."""
-        return self.state_slices["loss_gradient"].stop
+        return self.state_slices["branch_outage"].stop
 
     def state(self, observation: torch.Tensor) -> torch.Tensor:
         """(B, state_size) DC state of (B, obs_size) raw observations (layout ``dc_state_slices``): all that
@@ -146,7 +175,10 @@ class ActionConsequences(nn.Module):
         tie_p = torch.where(self.is_tie, branch_p[..., self.tie_branch], torch.zeros_like(flow))
         # d(losses)/d(move) at move 0, MW per MW of each unit: 2 sum_b r_b p_b PTDF_bg / base
         loss_gradient = (2.0 * self.branch_r_pu * branch_p) @ self.branch_ptdf / self.base_mva
-        return torch.cat([gen_p, imbalance, flow, tie_p, loss_gradient], dim=-1)
+        # a branch in service in the case that carries no flow at all (P and Q both exactly 0) is out
+        dead = self.in_service & (branch_p == 0) & (observation[..., s["branch_q_from_pu"]] == 0)
+        outage = torch.where(dead.any(-1), dead.int().argmax(-1), -1).to(observation.dtype).unsqueeze(-1)
+        return torch.cat([gen_p, imbalance, flow, tie_p, loss_gradient, outage], dim=-1)
 
     def setpoints_mw(self, state: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(observed outputs, setpoints after the action), both (B, n_gen) MW, of a DC ``state``."""
@@ -177,6 +209,9 @@ class ActionConsequences(nn.Module):
         s = self.state_slices
         flow, tie_p = state[..., s["monitored_flow_mw"]], state[..., s["tie_p_mw"]]
         shift = move_mw @ self.mon_ptdf.T
+        if len(self.outage_lodf) > 1:  # the outage's correction: LODF_mk times the move's flow on branch k
+            k = self.outage_index[state[..., s["branch_outage"].start].long().clamp_min(-1) + 1]
+            shift = shift + self.outage_lodf[k] * (move_mw * self.outage_ptdf[k]).sum(-1, keepdim=True)
         tie_flow = (tie_p + shift).abs() + flow - tie_p.abs()
         return torch.where(self.is_tie, tie_flow, flow + shift) / self.limit_mw
 
