@@ -135,6 +135,21 @@ def test_report_for_two_seeds_and_plain_sac(tmp_path):
     assert "before_greedy" not in part["agents"][2] and part["agents"][2]["train_frames"] > 0
     assert part["baselines"][0]["total_cases"] == 30 and part["baselines"][1]["total_cases"] == 10
     assert "| Oracle (10 labelled snapshots) |" in (tmp_path / "part" / "report.md").read_text()
+    # on a split where some snapshots have a branch out: every row also on each part, the parts adding up
+    import dataclasses
+
+    grid = load_grid("ieee39")
+    outages = dataclasses.replace(grid, scenario=dataclasses.replace(grid.scenario, line_outage_probability=0.5))
+    make_dataset(outages, DatasetConfig(n_snapshots=31, test_size=30, seed=4), out_dir=tmp_path / "n1", progress=False)
+    n1 = make_report([out], tmp_path / "n1_report", dataset_path=tmp_path / "n1", save_policies=False)
+    for row in n1["agents"] + n1["baselines"]:
+        parts = row["by_outage"]
+        assert parts["with_outage"]["snapshots"] + parts["without_outage"]["snapshots"] == 30
+        assert parts["with_outage"]["snapshots"] >= 5
+        weighted = sum(p["snapshots"] * p["success_rate"] for p in parts.values()) / 30
+        assert np.isclose(weighted, row["success_rate"])
+    assert "With and without a branch out of service" in (tmp_path / "n1_report" / "report.md").read_text()
+    assert "by_outage" not in data["agents"][0]  # a split without outages has no such parts
     # the ensemble with ranked validation: as safe, and said so in its row; a bad mode is refused before any work
     ranked = make_report(
         [runs], tmp_path / "ranked", command="pytest", save_policies=False, ensemble_validation="ranked"

@@ -113,6 +113,7 @@ def evaluate_agent(
         **lagrange_trace(record["progress"]),
         "train_command": record["train_command"],
         **({"float16_vs_float32": half_check} if half else {}),
+        **by_outage(test, ref, snap["solved"], snap["loss_mw"]),
     }
     pure = before_greedy(run, record, problem, test, ref, env_cfg)
     if pure is not None:
@@ -140,6 +141,20 @@ def before_greedy(run: RunFile, record: dict, problem: ControlProblem, test, ref
         "mean_loss_diff_pct": ev["mean_loss_diff_pct"],
         **ref.shares(snap["loss_mw"], snap["solved"]),
     }
+
+
+def by_outage(test, ref: References, solved: np.ndarray, loss: np.ndarray) -> dict:
+    """``{"by_outage": ...}``: success and the shares of a decision maker's (N,) outcomes on the snapshots with a
+    branch out of service (``with_outage``) and on the others (``without_outage``); {} for a split without any."""
+    outage = test["branch_outage"].numpy() >= 0
+    if not outage.any():
+        return {}
+    parts = {}
+    for name, mask in (("with_outage", outage), ("without_outage", ~outage)):
+        if mask.any():
+            shares = ref.subset(mask).shares(loss[mask], solved[mask])
+            parts[name] = {"snapshots": int(mask.sum()), "success_rate": float(solved[mask].mean()), **shares}
+    return {"by_outage": parts}
 
 
 def adopt_report_figures(evaluations: list[AgentEvaluation], baselines: list[dict], test) -> None:
@@ -184,12 +199,14 @@ def baseline_rows(problem: ControlProblem, test, ref: References) -> list[dict]:
             "success_rate": float((bench_freq_ok & (bench_counts == 0)).mean()),
             "mean_loss_diff_pct": 0.0,
             **ref.shares(ref.bench_loss, bench_freq_ok & (bench_counts == 0)),
+            **by_outage(test, ref, bench_freq_ok & (bench_counts == 0), ref.bench_loss),
         },
         {
             "label": "oracle (LP + AC re-dispatch)",
             **_labelled_rows(problem, test, "oracle", ref.oracle_labelled, ref.oracle_ok),
             "mean_loss_diff_pct": float(np.nanmean(oracle_diff)),
             **ref.shares(ref.oracle_loss, ref.oracle_ok),
+            **by_outage(test, ref, ref.oracle_ok, ref.oracle_loss),
         },
     ]
     if ref.has_optimum:
@@ -200,6 +217,7 @@ def baseline_rows(problem: ControlProblem, test, ref: References) -> list[dict]:
                 **_labelled_rows(problem, test, "optimum", ref.optimum_labelled, ref.optimum_ok),
                 "mean_loss_diff_pct": float(np.nanmean(optimum_diff)),
                 **ref.shares(ref.optimum_loss, ref.optimum_ok),
+                **by_outage(test, ref, ref.optimum_ok, ref.optimum_loss),
             }
         )
     return rows
@@ -244,5 +262,6 @@ def evaluate_ensemble(problem: ControlProblem, policies, test, ref: References, 
         **ref.shares(loss, solved),
         "decisions_by_source": sources,
         "overflow_where_reference_feasible": unsafe,
+        **by_outage(test, ref, solved, loss),
     }
     return EnsembleEvaluation(row=row, overflow_counts=counts)

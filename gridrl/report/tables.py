@@ -39,6 +39,24 @@ def table_ii(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def by_outage_table(rows: list[dict]) -> str:
+    """Success and the share of the reference's loss reduction on the snapshots with a branch out of service and
+    on the others, one line per row that has them (``by_outage``)."""
+    key = "optimum_share" if any(r.get("optimum_share") is not None for r in rows) else "oracle_share"
+    lines = [
+        "| Agent | with an outage: snapshots | success (%) | share | without: snapshots | success (%) | share |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for row in rows:
+        cells = []
+        for part in (row["by_outage"].get(k, {}) for k in ("with_outage", "without_outage")):
+            success = _fmt(part.get("success_rate"), pct=True)
+            cells.append(f"{part.get('snapshots', 0)} | {success} | {_fmt(part.get(key))}")
+        label = row.get("label") or f"{row['algo']} seed {row['seed']}"
+        lines.append(f"| {label} | {' | '.join(cells)} |")
+    return "\n".join(lines)
+
+
 def _greedy_cell(greedy: dict | None) -> str:
     """The training table's summary of a run's greedy improvement (conf/greedy/)."""
     if not greedy:
@@ -113,6 +131,9 @@ def report_markdown(report: dict, counts: dict) -> str:
         "",
         PAPER_FIGURES,
     ]
+    split = [r for r in report["agents"] + report["baselines"] if r.get("by_outage")]
+    if split:
+        lines += ["", "With and without a branch out of service (the same decisions):", "", by_outage_table(split)]
     ens = [b for b in report["baselines"] if "decisions_by_source" in b]
     if ens:
         e = ens[0]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import platform
 import time
 from dataclasses import dataclass
@@ -177,6 +178,11 @@ class References:
             oracle_labelled=oracle_labelled,
             optimum_labelled=optimum_labelled,
         )
+
+    def subset(self, mask: np.ndarray) -> References:
+        """The references of the snapshots ``mask`` (N,) selects."""
+        pick = lambda a: None if a is None else a[mask]  # noqa: E731
+        return References(**{f.name: pick(getattr(self, f.name)) for f in dataclasses.fields(self)})
 
     @property
     def has_optimum(self) -> bool:
