@@ -30,6 +30,9 @@ dataset:
   cache_dir: ${hydra:runtime.cwd}/data/datasets
 checkpoint:
   save_buffer: true
+init_from: null           # beyond the paper: a policy file, run folder or report folder whose agent starts the actor
+                          #   (fine-tuning on a changed grid; gridrl.training.init_from)
+init_critic_warmup_updates: 1000  # with init_from: the first updates train the (fresh) critics only
 bc:                       # beyond the paper: a behaviour-cloning warm start of the actor (runs named <algo>_bc);
                           #   its runs collect with the cloned policy from the first step (no random warm-up)
   dataset: null           # a dataset whose train split has oracle labels (make_dataset.py ... oracle_train=true)

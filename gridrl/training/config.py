@@ -16,6 +16,7 @@ from gridrl.grid import Grid, build_grid
 from gridrl.grid.overlay import bundled_overlay
 from gridrl.objectives.sac_lagrangian import COST_ESTIMATES, LAGRANGE_UPDATERS
 from gridrl.training.builders import ACTIVATIONS, COLLECTOR_BACKENDS
+from gridrl.training.checkpoint import POLICY_FILE
 from gridrl.training.exploration import SAFE_EXPLORATION
 
 
@@ -194,6 +195,9 @@ def validate_config(cfg: DictConfig) -> None:
         check_choice(cfg, key, allowed)
     if cfg.dataset.path and not Path(cfg.dataset.path).exists():
         raise ConfigError(f"config dataset.path={cfg.dataset.path!r}: no such dataset")
+    if OmegaConf.select(cfg, "init_from") is not None:
+        check_integer(cfg, "init_critic_warmup_updates", low=0)
+        init_policy_path(cfg)
     bc_dataset = OmegaConf.select(cfg, "bc.dataset")
     if bc_dataset is not None:
         if not Path(bc_dataset).exists():
@@ -203,6 +207,22 @@ def validate_config(cfg: DictConfig) -> None:
         check_integer(cfg, "bc.critic_warmup_updates", low=0)
         check_number(cfg, "bc.weight", low=0)
         check_number(cfg, "bc.lr", low=0, open_low=True)
+
+
+def init_policy_path(cfg: DictConfig) -> Path | None:
+    """The policy file ``init_from`` names (None without one); refused in one line where there is none."""
+    value = OmegaConf.select(cfg, "init_from")
+    if value is None:
+        return None
+    path = Path(str(value))
+    candidates = [path] if path.suffix == ".pt" else [path / POLICY_FILE]
+    candidates.append(path / "policies" / f"{cfg.algo.name}_seed{cfg.seed}.pt")
+    found = next((p for p in candidates if p.is_file()), None)
+    if found is None:
+        raise ConfigError(
+            f"config init_from={str(value)!r}: no policy file there ({' or '.join(str(p) for p in candidates)})"
+        )
+    return found
 
 
 def check_reward_offset(cfg: DictConfig, problem) -> None:

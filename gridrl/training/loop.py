@@ -30,6 +30,7 @@ from gridrl.training.evaluation import References, decision_time_ms, evaluate_po
 from gridrl.training.exploration import ScreenedExploration
 from gridrl.training.greedy import greedy_enabled, greedy_improvement, greedy_model
 from gridrl.training.imitation import attach_demonstrations, warm_start
+from gridrl.training.init_from import start_from_policy
 from gridrl.training.learner import Learner, make_learner  # noqa: F401  (re-exported)
 from gridrl.training.run_log import RunLog, evaluation_row
 from gridrl.training.run_state import Progress, ResumePoint
@@ -59,9 +60,12 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
         demos = attach_demonstrations(cfg, setup)
         if resume is None:
             progress.bc = warm_start(cfg, setup, demos)
+    if cfg.get("init_from") is not None and resume is None:
+        progress.init = start_from_policy(cfg, setup)
     total = int(cfg.collector.total_frames)
-    # random actions would only add overflows to a cloned policy's first experience
-    warmup_frames = 0 if setup.bc_data is not None else int(cfg.collector.init_random_frames)
+    # random actions would only add overflows to a cloned or trained policy's first experience
+    started = setup.bc_data is not None or cfg.get("init_from") is not None
+    warmup_frames = 0 if started else int(cfg.collector.init_random_frames)
     random_frames = max(warmup_frames - progress.frames, 0)
     model = greedy_model(cfg, learner.consequences)
     policy = learner.actor
@@ -166,6 +170,7 @@ def finish(cfg, run_dir: Path, setup: Setup, progress: Progress, start: float) -
         rejected_transitions=progress.rejected,
         peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,  # Linux reports KiB
         bc=progress.bc,
+        init_from=progress.init,
         greedy=progress.greedy,
         train_seconds=progress.history[-1]["seconds"] if progress.history else time.perf_counter() - start,
     )

@@ -39,6 +39,7 @@ class Progress:
     dropped: int = 0
     rejected: int = 0  # transitions of draws the DC screen rejected, stored unexecuted (exploration.teach_loading)
     bc: dict | None = None  # the behaviour-cloning warm start's figures (``bc.dataset``), None without one
+    init: dict | None = None  # the agent the actor started from (``init_from``), None without one
     greedy: dict | None = None  # the final greedy improvement's figures (``greedy``), once done
 
     def state_dict(self) -> dict:
