@@ -14,7 +14,7 @@ from gridrl.deploy import EnsembleDecider, Snapshot, half_weights, policy_from_s
 from gridrl.envs import action_mode_of, observation_vector
 from gridrl.powerflow import PowerFlowResult
 from gridrl.report.runs import RunFile, baseline_identity, lagrange_trace, training_record
-from gridrl.scenarios.dataset import split_fingerprint, stored_result
+from gridrl.scenarios.dataset import stored_result
 from gridrl.scenarios.problem import ControlProblem
 from gridrl.training.checkpoint import POLICY_BEFORE_GREEDY_FILE
 from gridrl.training.config import exploration_name
@@ -65,10 +65,17 @@ class AgentEvaluation:
 
 
 def evaluate_agent(
-    run: RunFile, problem: ControlProblem, test, ref: References, observations: torch.Tensor | None, half: bool
+    run: RunFile,
+    problem: ControlProblem,
+    test,
+    ref: References,
+    observations: torch.Tensor | None,
+    half: bool,
+    split_id: str,
 ) -> AgentEvaluation:
-    """Evaluate ``run``'s policy on ``test`` with the run's own env settings; with ``half``, its float16 weights,
-    and the row says how their decisions (on ``observations``) and outcomes differ from the float32 policy's."""
+    """Evaluate ``run``'s policy on ``test`` (``split_fingerprint``: ``split_id``) with the run's own env settings;
+    with ``half``, its float16 weights, and the row says how their decisions (on ``observations``) and outcomes
+    differ from the float32 policy's."""
     grid, path, state = problem.grid, run.path, run.state
     policy, meta = policy_from_state(state, path, problem)
     record = training_record(run)
@@ -115,22 +122,24 @@ def evaluate_agent(
         **({"float16_vs_float32": half_check} if half else {}),
         **by_outage(test, ref, snap["solved"], snap["loss_mw"]),
     }
-    pure = before_greedy(run, record, problem, test, ref, env_cfg)
+    pure = before_greedy(run, record, problem, test, ref, env_cfg, split_id)
     if pure is not None:
         row["before_greedy"] = pure
-        record = {**record, "before_greedy": {"split": split_fingerprint(test), "row": pure}}
+        record = {**record, "before_greedy": {"split": split_id, "row": pure}}
     return AgentEvaluation(row=row, per_snapshot=snap, policy=policy, state=state, record=record)
 
 
-def before_greedy(run: RunFile, record: dict, problem: ControlProblem, test, ref: References, env_cfg) -> dict | None:
+def before_greedy(
+    run: RunFile, record: dict, problem: ControlProblem, test, ref: References, env_cfg, split_id: str
+) -> dict | None:
     """The ``before_greedy`` figures of ``run``: its policy as its training left it before the greedy step
     (``policy_before_greedy.pt``, float32) on the same split, so that pure SSAC stands beside the improved
     policy; for a saved policy file, the figures its ``record`` kept when they were measured on this very split
-    (``split_fingerprint``); None otherwise (no greedy step, or no such policy or figures)."""
+    (``split_id``, its ``split_fingerprint``); None otherwise (no greedy step, or no such policy or figures)."""
     path = run.run / POLICY_BEFORE_GREEDY_FILE
     if not path.is_file():
         kept = record.get("before_greedy")
-        return dict(kept["row"]) if kept and kept.get("split") == split_fingerprint(test) else None
+        return dict(kept["row"]) if kept and kept.get("split") == split_id else None
     _, state = read_policy_file(path)
     ev = evaluate_policy(PlainActor(policy_from_state(state, path, problem)[0]), problem.grid, problem, test, env_cfg)
     snap = ev.pop("per_snapshot")
@@ -157,7 +166,7 @@ def by_outage(test, ref: References, solved: np.ndarray, loss: np.ndarray) -> di
     return {"by_outage": parts}
 
 
-def adopt_report_figures(evaluations: list[AgentEvaluation], baselines: list[dict], test) -> None:
+def adopt_report_figures(evaluations: list[AgentEvaluation], baselines: list[dict], split_id: str) -> None:
     """For agents read from the policy files of a report made before those kept their records: their figures
     before the greedy step from that report, when its baseline rows are this split's (``baseline_identity``)."""
     for e in evaluations:
@@ -165,7 +174,7 @@ def adopt_report_figures(evaluations: list[AgentEvaluation], baselines: list[dic
         if kept and "baselines" in kept and "before_greedy" not in e.row:
             if kept["baselines"] == baseline_identity(baselines):
                 e.row["before_greedy"] = dict(kept["row"])
-                e.record["before_greedy"] = {"split": split_fingerprint(test), "row": dict(kept["row"])}
+                e.record["before_greedy"] = {"split": split_id, "row": dict(kept["row"])}
 
 
 def _labelled_rows(problem: ControlProblem, test, name: str, labelled: np.ndarray, ok: np.ndarray) -> dict:

@@ -31,7 +31,7 @@ from gridrl.report.figures import LAMBDA_COST_FIGURE, lambda_cost_figure, paper_
 from gridrl.report.policies import save_policies as _save_policies
 from gridrl.report.runs import find_runs, read_runs, training_curves, write_training_log
 from gridrl.report.tables import report_markdown, table_ii
-from gridrl.scenarios.dataset import labelled_overflow_counts
+from gridrl.scenarios.dataset import labelled_overflow_counts, split_fingerprint
 from gridrl.scenarios.problem import ControlProblem
 from gridrl.training.config import grid_from_cfg
 from gridrl.training.evaluation import hardware
@@ -131,13 +131,14 @@ def make_report(
         )
 
     observations = snapshot_observations(problem, test[: min(n, 64)]) if half else None
-    evaluations = [evaluate_agent(run, problem, test, ref, observations, half) for run in runs]
+    split_id = split_fingerprint(test)  # what the figures kept in the policy files were measured on
+    evaluations = [evaluate_agent(run, problem, test, ref, observations, half, split_id) for run in runs]
     agents = [e.row for e in evaluations]
     per = {e.row["label"]: e.per_snapshot for e in evaluations}
     safe = [e for e in evaluations if is_safe_agent(e.state["meta"])]
 
     baselines = baseline_rows(problem, test, ref)
-    adopt_report_figures(evaluations, baselines, test)
+    adopt_report_figures(evaluations, baselines, split_id)
     oracle_diff = ref.loss_diff_pct(ref.oracle_loss, ref.oracle_ok)
     optimum_diff = ref.loss_diff_pct(ref.optimum_loss, ref.optimum_ok) if ref.has_optimum else None
     counts = {"Benchmark": test["benchmark", "overflow_count"].numpy()}

@@ -100,6 +100,15 @@ def _number(text: str | None) -> int | float | None:
     return int(text) if text.lstrip("-").isdigit() else float(text)
 
 
+def _progress_rows(path: Path, keep=lambda row: True) -> list[dict]:
+    """The rows ``keep`` selects of a progress.csv or training_curves.csv, ``PROGRESS_KEYS`` as numbers ([] without
+    the file)."""
+    if not path.is_file():
+        return []
+    with open(path) as f:
+        return [{k: _number(r.get(k)) for k in PROGRESS_KEYS} for r in csv.DictReader(f) if keep(r)]
+
+
 def training_record(run: RunFile) -> dict:
     """What ``run``'s training left behind: ``result`` (``RESULT_KEYS`` of its ``result.json``), ``progress``
     (its periodic evaluations, ``PROGRESS_KEYS`` as numbers) and ``train_command``; read from a run folder, or
@@ -108,15 +117,11 @@ def training_record(run: RunFile) -> dict:
     if run.run.is_file():
         saved = run.state.get("training") or _report_record(run)
         return {"result": {}, "progress": [], "train_command": None, **saved}
-    result_path, progress_path = run.run / "result.json", run.run / "progress.csv"
+    result_path = run.run / "result.json"
     result = json.loads(result_path.read_text()) if result_path.is_file() else {}
-    progress = []
-    if progress_path.is_file():
-        with open(progress_path) as f:
-            progress = [{k: _number(r.get(k)) for k in PROGRESS_KEYS} for r in csv.DictReader(f)]
     return {
         "result": {k: result[k] for k in RESULT_KEYS if k in result},
-        "progress": progress,
+        "progress": _progress_rows(run.run / "progress.csv"),
         "train_command": train_command(run.run),
     }
 
@@ -140,14 +145,10 @@ def _report_record(run: RunFile) -> dict:
     row = next((a for a in report["agents"] if (a["algo"], a["seed"]) == (meta["algo"], meta["seed"])), None)
     if row is None:
         return {}
-    progress = []
-    if (report_dir / "training_curves.csv").is_file():
-        with open(report_dir / "training_curves.csv") as f:
-            mine = [r for r in csv.DictReader(f) if (r["algo"], r["seed"]) == (str(meta["algo"]), str(meta["seed"]))]
-        progress = [{k: _number(r.get(k)) for k in PROGRESS_KEYS} for r in mine]
+    mine = (str(meta["algo"]), str(meta["seed"]))
     record = {
         "result": {k: row[k] for k in RESULT_KEYS if row.get(k) is not None},
-        "progress": progress,
+        "progress": _progress_rows(report_dir / "training_curves.csv", lambda r: (r["algo"], r["seed"]) == mine),
         "train_command": row.get("train_command"),
     }
     if "before_greedy" in row:

@@ -132,10 +132,9 @@ class DatasetConfig:
     def labelled_rows(self, name: str, chunk: Chunk) -> np.ndarray:
         """(chunk.size - chunk.label_from,) bool: which of ``chunk``'s rows from ``label_from`` on get label
         ``name`` (all of them, but for the test rows past ``<name>_test_size``)."""
-        rows = np.arange(chunk.start + chunk.label_from, chunk.stop)
         size = getattr(self, f"{name}_test_size")
-        n_train = self.n_snapshots - self.test_size
-        return (rows < n_train) | (size is None) | (rows < n_train + (size or 0))
+        stop = self.n_snapshots if size is None else self.n_snapshots - self.test_size + size
+        return np.arange(chunk.start + chunk.label_from, chunk.stop) < stop
 
 
 @dataclass(frozen=True)
