@@ -106,3 +106,33 @@ def test_greedy_improvement_kept_when_validated_undone_when_not_and_never_repeat
     assert greedy["objective"] == "dc" and greedy["updates"] >= 40 and greedy["updates_kept"] > 0
     assert greedy["objective_after"] > greedy["objective_before"]
     assert greedy["validation_loss_mw_after"] < greedy["validation_loss_mw_before"]
+
+
+def test_evaluation_in_smaller_batches_gives_the_same_snapshots(grid, problem, monkeypatch):
+    """A large grid's evaluation runs in fewer rows per batch (``EVAL_BATCH_NUMBERS``): every snapshot's verdict
+    is the one of the 500-row batch, the last, shorter batch included, and its figures agree within float32
+    rounding (the power flows start from another row's history)."""
+    import numpy as np
+    from omegaconf import OmegaConf
+
+    from gridrl.envs.frequency_env import observation_size
+    from gridrl.scenarios.dataset import generate_snapshots
+    from gridrl.scenarios.dataset_config import DatasetConfig
+    from gridrl.training import evaluation
+
+    _, test = generate_snapshots(grid, DatasetConfig(n_snapshots=41, test_size=40, seed=5, oracle=False), False)
+    env_cfg = OmegaConf.create({"max_steps": 1, "freq_tolerance_hz": 0.02, "reward": {"e1": 1.0, "e2": 100.0}})
+    weights = torch.randn(observation_size(grid), grid.n_plant, generator=torch.Generator().manual_seed(0))
+    policy = TensorDictModule(
+        lambda obs: 0.1 * torch.tanh(obs @ weights * 0.01), in_keys=["observation"], out_keys=["action"]
+    )
+    whole = evaluate_policy(policy, grid, problem, test, env_cfg)["per_snapshot"]
+    monkeypatch.setattr(evaluation, "EVAL_BATCH_NUMBERS", 7 * observation_size(grid))  # 7 rows: 5 x 7 + 5
+    pieces = evaluate_policy(policy, grid, problem, test, env_cfg)["per_snapshot"]
+    assert np.array_equal(pieces["snapshot_index"], np.arange(40))
+    assert 0 < whole["solved"].sum() < 40  # the policy's actions matter: some snapshots solved, some not
+    for key, value in whole.items():
+        if value.dtype.kind == "f":
+            np.testing.assert_allclose(pieces[key], value, rtol=1e-6, atol=1e-6, err_msg=key)
+        else:
+            np.testing.assert_array_equal(pieces[key], value, err_msg=key)

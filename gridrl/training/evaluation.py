@@ -13,7 +13,13 @@ from tensordict import TensorDictBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from gridrl.envs import DEFAULT_ACTION_MODE, FrequencyControlEnv, check_action_mode, make_env
+from gridrl.envs.frequency_env import observation_size
 from gridrl.scenarios.dataset import label_mask
+
+#: observation numbers one evaluation batch holds at most (104 rows of case4661's 19,058, 207 of activsg2000's
+#: 9,634): the rollout keeps every field of the batch's rows (case4661's 500 test rows at batch 500 peaked 3.1 GB
+#: above the process, at batch 100 0.8 GB; verdicts the same, figures within float32 rounding)
+EVAL_BATCH_NUMBERS = 2_000_000
 
 
 def hardware() -> str:
@@ -56,7 +62,8 @@ def decision_time_ms(policy, observation: torch.Tensor, repeats: int = 50) -> fl
 def evaluate_policy(
     policy, grid, problem, split: TensorDictBase, env_cfg, max_snapshots: int | None = None, batch_size: int = 500
 ) -> dict:
-    """Run ``policy`` deterministically on the first ``max_snapshots`` of ``split``.
+    """Run ``policy`` deterministically on the first ``max_snapshots`` of ``split``, ``batch_size`` rows at a time
+    (fewer on a grid whose observation is large: ``EVAL_BATCH_NUMBERS``).
 
     Returns aggregate figures (``success_rate`` in [0, 1], unsolved counts w.r.t. frequency and
     flows, ``mean_return``, mean losses and eq. 23's loss difference against the benchmark) and
@@ -65,7 +72,8 @@ def evaluate_policy(
     action_mode = env_cfg.get("action_mode", DEFAULT_ACTION_MODE)
     check_action_mode(policy, action_mode, where="env.action_mode")
     n = split.batch_size[0] if max_snapshots is None else min(max_snapshots, split.batch_size[0])
-    batch = min(batch_size, n)
+    obs_size = observation_size(grid)
+    batch = max(1, min(batch_size, n, EVAL_BATCH_NUMBERS // obs_size))
     base = FrequencyControlEnv(
         grid,
         dataset=split[:n],

@@ -130,13 +130,16 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
 
 
 def exploration_policy(cfg: DictConfig, setup: Setup, random_frames: int) -> ScreenedExploration:
-    """``exploration=dc``: the live actor behind the DC screen; each collector worker draws its share of the
-    ``random_frames`` warm-up rows uniformly."""
+    """``exploration=dc``: the live actor behind the DC screen (on the learner's DC model where it has one);
+    each collector worker draws its share of the ``random_frames`` warm-up rows uniformly."""
     workers = 1 if cfg.collector.get("backend", "single") == "single" else int(cfg.collector.num_workers)
     screen = cfg.exploration
+    consequences = setup.learner.consequences
+    if consequences is None:
+        consequences = ActionConsequences(setup.problem, cfg.env.action_mode)
     return ScreenedExploration(
         setup.learner.actor,
-        ActionConsequences(setup.problem, cfg.env.action_mode),
+        consequences,
         setup.meta["n_actions"],
         candidates=int(screen.candidates),
         margin=float(screen.margin),
