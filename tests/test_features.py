@@ -37,7 +37,8 @@ def test_predicted_consequences_match_the_ac_power_flow(ieee118, scale):
     )
     act = torch.as_tensor(action, dtype=torch.float32)
     _, predicted_setpoint = features.setpoints_mw(features.state(td["observation"]), act)
-    assert np.abs(predicted_setpoint.double().numpy() - setpoint).max() < 10.0  # MW, of moves up to 1,000s
+    moving = features.moving.numpy()
+    assert np.abs(predicted_setpoint.double().numpy() - setpoint[:, moving]).max() < 10.0  # MW, of moves up to 1,000s
     out = features(features.state(td["observation"]), act).double().numpy()
     assert out.shape == (n, grid.n_monitored + 1) and features.n_features == grid.n_monitored + 1
     td["action"] = act
@@ -52,6 +53,26 @@ def test_predicted_consequences_match_the_ac_power_flow(ieee118, scale):
     freq = features.predict(features.state(td["observation"]), act)[2].double().numpy()
     freq_ac = after["freq_dev_hz"].reshape(-1).double().numpy()
     assert np.abs(freq - freq_ac).mean() < 0.1 * 0.02 and np.corrcoef(freq, freq_ac)[0, 1] > 0.99  # Hz
+
+
+@pytest.mark.parametrize("mode", ["benchmark_residual", "reserve_share"])
+def test_the_dc_model_leaves_out_only_units_that_eq18_never_moves(mode):
+    """activsg2000 has 112 units outside any plant with no range and no droop share: the DC model drops them
+    (``moving``), and eq. 18 with random actions of either mode leaves their setpoints where they were."""
+    grid = load_grid("activsg2000")
+    problem = ControlProblem(grid)
+    features = ActionConsequences(problem, mode)
+    still = np.setdiff1d(np.arange(grid.n_gen), features.moving.numpy())
+    assert len(still) == 112
+    n = 64
+    env = FrequencyControlEnv(grid, batch_size=(n,), seed=4, problem=problem, action_mode=mode)
+    td = env.reset()
+    imbalance = td["imbalance_mw"].reshape(-1).double().numpy()
+    before = env._setpoint.copy()
+    action = np.random.default_rng(2).uniform(-1.0, 1.0, (n, grid.n_plant))
+    setpoint, _ = apply_redispatch(problem, action, before.copy(), np.zeros((n, 1)), np.zeros((n, 1)), imbalance, mode)
+    assert not np.allclose(setpoint, before)  # the others moved
+    np.testing.assert_array_equal(setpoint[:, still], before[:, still])
 
 
 def test_critic_with_features_passes_gradients_to_the_action(ieee118):
@@ -138,7 +159,7 @@ def test_dc_state_survives_the_observation_projection(tmp_path, ieee118):
     action = torch.rand(32, grid.n_plant, dtype=torch.float32) * 2.0 - 1.0
     gen_p, after = features.setpoints_mw(state, action)
     move = (after - gen_p).double()
-    shift = move @ features.branch_ptdf.double().T
+    shift = move @ features.branch_ptdf[:, features.moving].double().T
     branch_p = obs[:, features.slices["branch_p_from_pu"]].double() * features.base_mva
     direct = (features.branch_r_pu.double() * shift * (2.0 * branch_p + shift)).sum(-1) / features.base_mva
     assert torch.allclose(features.predict(state, action)[1].double(), direct, rtol=1e-4, atol=1e-3)

@@ -126,28 +126,34 @@ class ActionConsequences(nn.Module):
         self.slices = observation_slices(g)
         self.state_slices = dc_state_slices(g.n_gen, len(problem.limit_mw))
         beta = problem.engine.beta_gen_mw_per_hz
-        gen_bus = g.gen_bus
-        mon_ptdf = monitored_ptdf(problem)[:, gen_bus]  # (n_monitored, n_gen): MW per MW of each unit
-        branch_ptdf = monitored_ptdf(problem, branch_weights=identity(g.n_branch, format="csr"))[:, gen_bus]
-        r_pu = np.where(g.branch_in_service, g.case.branch[:, BR_R], 0.0)
         plant = g.plant_of_gen
+        p_min, p_max = g.gen_p_min_mw, g.gen_p_max_mw
+        # the units an action or the cover can move from their observed outputs: a plant's, any with a range, any
+        # with a droop share (case4661: 724 of 1,176; the others are out of service); the model works on them only
+        moving = np.flatnonzero((plant >= 0) | (p_max > p_min) | (beta > 0))
+        branch_ptdf = monitored_ptdf(problem, branch_weights=identity(g.n_branch, format="csr"))[:, g.gen_bus]
+        moving_ptdf = branch_ptdf[:, moving]
+        r_pu = np.where(g.branch_in_service, g.case.branch[:, BR_R], 0.0)
         tie = problem.is_tie
         buffers = {
-            "droop_share": beta / beta.sum(),
-            "p_min_mw": g.gen_p_min_mw,
-            "p_max_mw": g.gen_p_max_mw,
-            "plant_index": np.clip(plant, 0, None),
-            "in_plant": plant >= 0,
-            "mon_ptdf": mon_ptdf,
-            "branch_ptdf": branch_ptdf,
+            "moving": moving,
+            "droop_share": (beta / beta.sum())[moving],
+            "p_min_mw": p_min[moving],
+            "p_max_mw": p_max[moving],
+            "plant_index": np.clip(plant[moving], 0, None),
+            "in_plant": plant[moving] >= 0,
+            "mon_ptdf": monitored_ptdf(problem)[:, g.gen_bus[moving]],  # (n_monitored, n_moving): MW per MW
+            "branch_ptdf": branch_ptdf,  # (n_branch, n_gen): the state's loss gradient reads every unit's
             "branch_r_pu": r_pu,
             "limit_mw": problem.limit_mw,
             "is_tie": tie,
             "tie_branch": np.where(tie, problem.tie_branch, 0),
-            # (n_gen, n_gen) MW of losses per MW^2 of the units' moves: PTDF^T diag(r) PTDF / base
-            "loss_hessian": branch_ptdf.T @ (r_pu[:, None] * branch_ptdf) / float(g.base_mva),
+            # (n_moving, n_moving) MW of losses per MW^2 of the units' moves: PTDF^T diag(r) PTDF / base
+            "loss_hessian": moving_ptdf.T @ (r_pu[:, None] * moving_ptdf) / float(g.base_mva),
         }
-        buffers.update(outage_factors(problem, g.outage_candidate_rows() if g.scenario.line_outage_probability else []))
+        outages = outage_factors(problem, g.outage_candidate_rows() if g.scenario.line_outage_probability else [])
+        outages["outage_ptdf"] = outages["outage_ptdf"][:, moving]
+        buffers.update(outages)
         buffers["in_service"] = g.branch_in_service
         for name, value in buffers.items():
             value = np.ascontiguousarray(value)  # Ray's weight sync sends contiguous tensors only
@@ -181,9 +187,10 @@ class ActionConsequences(nn.Module):
         return torch.cat([gen_p, imbalance, flow, tie_p, loss_gradient, outage], dim=-1)
 
     def setpoints_mw(self, state: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(observed outputs, setpoints after the action), both (B, n_gen) MW, of a DC ``state``."""
+        """(observed outputs, setpoints after the action), both (B, n_moving) MW, of a DC ``state``: the units
+        ``moving`` lists (the others keep their outputs)."""
         s = self.state_slices
-        gen_p = state[..., s["gen_p_mw"]]
+        gen_p = state[..., s["gen_p_mw"]][..., self.moving]
         imbalance = state[..., s["imbalance_mw"]]  # (B, 1)
         before = gen_p - self.droop_share * imbalance
         up = (self.p_max_mw - before).clamp_min(0.0)
@@ -225,7 +232,7 @@ class ActionConsequences(nn.Module):
         lowers losses by x MW raises f by x / beta."""
         gen_p, after = self.setpoints_mw(state, action)
         move = after - gen_p
-        gradient = state[..., self.state_slices["loss_gradient"]]
+        gradient = state[..., self.state_slices["loss_gradient"]][..., self.moving]
         loss_change_mw = (move * (gradient + move @ self.loss_hessian)).sum(-1)
         freq_dev_hz = (move.sum(-1) - loss_change_mw) / self.beta_mw_per_hz
         return self._loading_frac(state, move), loss_change_mw, freq_dev_hz
