@@ -21,6 +21,8 @@ collector:
   frames_per_batch: 128
 optim:
   utd_ratio: 0.25
+eval:
+  every_frames: 1000      # half the paper's rate: each evaluation also writes the 1.7 GB checkpoint
 time_budget_s: 2100
 dataset:
   n_test: 2000
