@@ -9,7 +9,7 @@ import torch
 
 from gridrl.deploy import load_policy
 from gridrl.training import loop
-from gridrl.training.checkpoint import CheckpointError, read_checkpoint
+from gridrl.training.checkpoint import CheckpointError, CheckpointMismatchError, read_checkpoint
 from tests.conftest import train_cfg
 
 RUN = (
@@ -58,6 +58,16 @@ def test_killed_run_resumes_to_the_uninterrupted_result(tmp_path, monkeypatch, c
     assert _rows(tmp_path / "killed") == _rows(tmp_path / "whole") and len(_rows(tmp_path / "whole")) == 3
     state = read_checkpoint(tmp_path / "killed" / "checkpoint.pt")
     assert state["progress"]["frames"] == 1536 and json.dumps(state["meta"])  # plain data throughout
+
+    # a checkpoint whose networks are laid out otherwise (another version or config) is refused in one line
+    loss_state = state["learner"]["loss"]
+    weight = next(k for k in loss_state if k.startswith("qvalue_network_params") and k.endswith("weight"))
+    loss_state[weight] = torch.zeros(2, 3)
+    (tmp_path / "other").mkdir()
+    torch.save(state, tmp_path / "other" / "checkpoint.pt")
+    with pytest.raises(CheckpointMismatchError, match="do not fit this run's") as refused:
+        loop.train(cfg, tmp_path / "other")
+    assert "\n" not in str(refused.value)
 
 
 @pytest.mark.parametrize("content", [b"", b"PK\x03\x04 truncated zip", b"not a checkpoint at all"])

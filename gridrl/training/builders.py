@@ -43,15 +43,27 @@ class NormalizedMLP(nn.Module):
     The statistics are buffers, so they travel with the state dict into checkpoints, exported
     policies and ``gridrl.deploy``. Later inputs (the action of a Q network) pass unchanged.
     ``features``: a module of the last input (the DC state) and the ones between whose output replaces the
-    last input (a critic's ``ActionConsequences`` of the DC state and the action).
+    last input (a critic's ``ActionConsequences`` of the DC state and the action). It is held outside the
+    module tree (no parameters, nothing to save): a loss's functional copies of the critic then leave it out of
+    their parameters, so that an ensemble of critics called under ``vmap`` computes it once for all its members
+    (case4661: one SAC update of the preset 184 -> 123 ms).
     """
 
     def __init__(self, mlp: nn.Module, obs_size: int, features: nn.Module | None = None):
         super().__init__()
         self.mlp = mlp
-        self.features = features
+        self._features = (features,)  # a tuple: not a submodule (see above)
         self.register_buffer("obs_mean", torch.zeros(obs_size))
         self.register_buffer("obs_std", torch.ones(obs_size))
+
+    @property
+    def features(self) -> nn.Module | None:
+        return self._features[0]
+
+    def _apply(self, fn, recurse: bool = True):
+        if self.features is not None:  # moves with the critic (.to(device), .float(), ...)
+            self.features._apply(fn)
+        return super()._apply(fn, recurse)
 
     def set_statistics(self, mean: torch.Tensor, std: torch.Tensor) -> None:
         self.obs_mean.copy_(mean)

@@ -146,7 +146,14 @@ class ResumePoint:
             raise CheckpointMismatchError(
                 f"{path}: made with env.action_mode={made_with!r}, this run has {meta['action_mode']!r}"
             )
-        setup.learner.load_state_dict(self.learner)
+        try:
+            setup.learner.load_state_dict(self.learner)
+        except (RuntimeError, ValueError, KeyError) as exc:  # torch's or TensorDict's: the networks laid out otherwise
+            reason = str(exc).strip().splitlines()[0][:160]
+            raise CheckpointMismatchError(
+                f"{path}: its networks do not fit this run's ({reason}); made by another gridrl version or config, "
+                "delete it to start afresh"
+            ) from None
         if self.buffer is not None:
             setup.buffer.load_state_dict(self.buffer)
             if setup.learner.consequences is not None:
