@@ -107,8 +107,10 @@ def test_report_for_two_seeds_and_plain_sac(tmp_path):
     assert "before_greedy" in shipped["agents"][2] and "fig4_training_return.png" in shipped["figures"]
     assert (tmp_path / "shipped" / "training_curves.csv").read_text() == (out / "training_curves.csv").read_text()
     assert shipped["baselines"][-1]["success_rate"] == ensemble["success_rate"]
-    # a report whose policy files keep no record (as saved before they did): the record comes from its report.json
-    # and training_curves.csv, the figures before the greedy step only where its baselines are this split's
+    # a report whose policy files keep no record (as saved before they did), made in another clone (the case file
+    # they record is gone: the bundled grid of their name stands in, fingerprint-checked): the record comes from
+    # its report.json and training_curves.csv, the figures before the greedy step only where its baselines are
+    # this split's
     import shutil
 
     from gridrl.training.checkpoint import read_checkpoint, save_checkpoint
@@ -118,6 +120,7 @@ def test_report_for_two_seeds_and_plain_sac(tmp_path):
     for file in (legacy / "policies").glob("*.pt"):
         bare = read_checkpoint(file)
         bare.pop("training")
+        bare["config"]["grid"]["case"] = str(tmp_path / "another_clone" / "case39.m")
         save_checkpoint(file, bare)
     again = make_report([legacy], tmp_path / "legacy_again", command="pytest", save_policies=False)
     for agent in again["agents"]:

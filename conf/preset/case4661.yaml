@@ -1,6 +1,6 @@
 # @package _global_
 # Training preset of case4661 (picked by grid=case4661; its greedy step: conf/greedy/case4661.yaml): 4661 buses,
-# 631 plants, a 19,058-dim observation; activsg2000's recipe with a longer collection and a stronger loss term.
+# 631 plants, a 19,058-dim observation; activsg2000's recipe with a longer collection.
 network_hidden: [256, 256]
 algo:
   observation_projection: 512  # the networks learn on the leading principal components of the standardised
@@ -13,9 +13,8 @@ exploration:
 env:
   batch_size: 64
   reward:
-    e1: 6.0               # above 1.5 x the nominal C_sys / E2 (gridrl.envs.transforms.safe_reward_floor)
-    e2: 250.0             # MW of losses per unit of reward, for 786 MW of nominal losses: the 40-530 MW between
-                          #   a first safe re-dispatch and the optimum's are 0.2-2 units of reward
+    e1: 4.0               # above 1.5 x the nominal C_sys / E2 (gridrl.envs.transforms.safe_reward_floor)
+    e2: 1000.0            # MW of losses per unit of reward, for 786 MW of nominal losses
 collector:
   total_frames: 200000
   frames_per_batch: 128

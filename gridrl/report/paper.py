@@ -17,6 +17,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from gridrl.deploy import is_safe_agent
 from gridrl.deploy.decider import VALIDATION_MODES
+from gridrl.deploy.environment import policy_grid
 from gridrl.errors import InputError
 from gridrl.report.evaluation import (
     References,
@@ -33,7 +34,6 @@ from gridrl.report.runs import find_runs, read_runs, training_curves, write_trai
 from gridrl.report.tables import report_markdown, table_ii
 from gridrl.scenarios.dataset import labelled_overflow_counts, split_fingerprint
 from gridrl.scenarios.problem import ControlProblem
-from gridrl.training.config import grid_from_cfg
 from gridrl.training.evaluation import hardware
 from gridrl.training.loop import eval_dataset
 
@@ -119,7 +119,9 @@ def make_report(
     out_dir = Path(out_dir)
     runs = read_runs(run_paths)
     cfg: DictConfig = OmegaConf.create(runs[0].state["config"])
-    grid = grid_from_cfg(cfg.grid)
+    # the recorded case file, or the bundled grid of that name where it has moved (another clone of the
+    # repository), checked against the policy file's grid fingerprint
+    grid = policy_grid(runs[0].state, runs[0].path)
     problem = ControlProblem(grid, freq_tolerance_hz=float(cfg.env.freq_tolerance_hz))
     test = _test_split(cfg, grid, problem, dataset_path, max_snapshots)
     n = test.batch_size[0]
