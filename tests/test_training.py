@@ -136,3 +136,26 @@ def test_evaluation_in_smaller_batches_gives_the_same_snapshots(grid, problem, m
             np.testing.assert_allclose(pieces[key], value, rtol=1e-6, atol=1e-6, err_msg=key)
         else:
             np.testing.assert_array_equal(pieces[key], value, err_msg=key)
+
+
+def test_greedy_course_with_patience_goes_on_through_a_failing_round_and_keeps_only_passing_ones():
+    """Without retries, a round that solves fewer validation snapshots ends the course, unless ``patience`` is
+    left: the course then goes on from it, never keeps it, and a passing round gives the patience back."""
+    from gridrl.training.greedy import GreedyCourse
+
+    policy = torch.nn.Linear(1, 1)
+
+    def course(patience):
+        return GreedyCourse(10, 5, 0, 0.0, 1.0, 100.0, {}, patience=patience)
+
+    strict, patient = course(0), course(1)
+    # rounds: pass at 90 MW, fail at 70, pass at 80, fail, fail
+    for success, loss_mw in [(1.0, 90.0), (0.99, 70.0), (1.0, 80.0), (0.98, 60.0), (0.97, 50.0)]:
+        for c in (strict, patient):
+            if c.running():
+                with torch.no_grad():
+                    policy.weight.fill_(loss_mw)
+                assert c.judge(2, success, loss_mw, policy) is False  # nothing is undone without retries
+    assert strict.stopped and strict.best_loss_mw == 90.0 and strict.kept == 2
+    assert patient.stopped and patient.best_loss_mw == 80.0 and patient.kept == 6 and patient.done == 10
+    assert patient.best_state["weight"].item() == 80.0

@@ -9,5 +9,6 @@ updates: 3000
 checks: 30
 validation: 1000
 cost_weight: 0.0
+patience: 5
 dc_margin: 0.9
 dc_freq_margin: 0.8

@@ -10,6 +10,8 @@ checks: 4             # in this many rounds, each kept only if it solves as many
 validation: 1000      # snapshots of the training distribution, drawn with their own seed, that each round is checked on
 cost_weight: 1.0      # SSAC: weight of the cost critic (plain SAC: 0, its own objective)
 retries: 3            # SSAC: a round that solves fewer is taken again with 4x the cost weight, this many times
+patience: 0           # without retries (cost_weight 0, plain SAC): rounds in a row that may solve fewer, the course
+                      #   going on from them, before the step ends (never kept; 0: the first one ends it)
 dc_margin: 0.95       # dc, critics_dc: x each monitored element's limit
 dc_freq_margin: 0.8   # dc, critics_dc: x env.freq_tolerance_hz (null: no frequency term)
 dc_penalty: 100.0     # dc, critics_dc: weight of the loading and frequency penalty

@@ -87,7 +87,9 @@ class GreedyCourse:
     """Which rounds of the greedy step stand. A round is kept while the policy solves at least as many validation
     snapshots as before the first round, and is the best so far at lower mean losses; the first round that solves
     fewer ends the course, unless retries are left: then it is undone and taken again with four times the cost
-    weight. The policy ends at the best kept round."""
+    weight; or, without retries, unless ``patience`` is left: then the course goes on from it (it is never the
+    best), and a round that solves as many again gives the patience back. The policy ends at the best kept
+    round."""
 
     total_updates: int
     rounds: int
@@ -96,6 +98,8 @@ class GreedyCourse:
     success_before: float
     best_loss_mw: float
     best_state: dict
+    patience: int = 0
+    failed_in_a_row: int = 0
     round: int = 0
     done: int = 0  # updates taken, undone ones included
     applied: int = 0  # updates in the current policy
@@ -114,13 +118,18 @@ class GreedyCourse:
         """Record a finished round of ``steps`` updates and its validation; returns whether to undo it (a retry)."""
         self.done, self.applied = self.done + steps, self.applied + steps
         if success < self.success_before:
-            if self.retries_left == 0:
-                self.stopped = True
+            if self.retries_left > 0:
+                self.retries_left -= 1
+                self.cost_weight *= 4.0
+                self.applied -= steps
+                return True
+            if self.failed_in_a_row < self.patience:
+                self.failed_in_a_row += 1
+                self.round += 1
                 return False
-            self.retries_left -= 1
-            self.cost_weight *= 4.0
-            self.applied -= steps
-            return True
+            self.stopped = True
+            return False
+        self.failed_in_a_row = 0
         if mean_loss_mw < self.best_loss_mw:
             self.kept, self.best_loss_mw = self.applied, mean_loss_mw
             self.best_state = copy.deepcopy(policy.state_dict())
@@ -173,6 +182,7 @@ def greedy_improvement(cfg: DictConfig, setup, model=None) -> dict:
         success_before=success_before,
         best_loss_mw=loss_before,
         best_state=copy.deepcopy(policy.state_dict()),
+        patience=int(g.get("patience", 0)),
     )
     while course.running():
         start = copy.deepcopy(policy.state_dict()), copy.deepcopy(optim.state_dict())
