@@ -159,3 +159,15 @@ def test_greedy_course_with_patience_goes_on_through_a_failing_round_and_keeps_o
     assert strict.stopped and strict.best_loss_mw == 90.0 and strict.kept == 2
     assert patient.stopped and patient.best_loss_mw == 80.0 and patient.kept == 6 and patient.done == 10
     assert patient.best_state["weight"].item() == 80.0
+
+
+def test_greedy_course_prefers_the_round_that_solves_more():
+    """From a policy that solves few validation snapshots (a diverged one's mean losses are low: its rows carry
+    none), the best round is the one that solves the most, not the one with the lowest mean losses."""
+    from gridrl.training.greedy import GreedyCourse
+
+    c = GreedyCourse(6, 3, 0, 0.0, 0.01, 0.0, {})
+    policy = torch.nn.Linear(1, 1)
+    for success, loss_mw in [(0.85, 965.8), (0.995, 856.2), (0.995, 870.0)]:
+        c.judge(2, success, loss_mw, policy)
+    assert c.best_success == 0.995 and c.best_loss_mw == 856.2 and c.kept == 4

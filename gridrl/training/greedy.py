@@ -88,8 +88,9 @@ class GreedyCourse:
     snapshots as before the first round, and is the best so far at lower mean losses; the first round that solves
     fewer ends the course, unless retries are left: then it is undone and taken again with four times the cost
     weight; or, without retries, unless ``patience`` is left: then the course goes on from it (it is never the
-    best), and a round that solves as many again gives the patience back. The policy ends at the best kept
-    round."""
+    best), and a round that solves as many again gives the patience back. The best round solves the most
+    validation snapshots, at the lowest mean losses among those that solve as many. The policy ends at the best
+    kept round."""
 
     total_updates: int
     rounds: int
@@ -100,6 +101,7 @@ class GreedyCourse:
     best_state: dict
     patience: int = 0
     failed_in_a_row: int = 0
+    best_success: float = -1.0  # the best round's validation success (``success_before`` until a round beats it)
     round: int = 0
     done: int = 0  # updates taken, undone ones included
     applied: int = 0  # updates in the current policy
@@ -130,8 +132,9 @@ class GreedyCourse:
             self.stopped = True
             return False
         self.failed_in_a_row = 0
-        if mean_loss_mw < self.best_loss_mw:
-            self.kept, self.best_loss_mw = self.applied, mean_loss_mw
+        best = max(self.best_success, self.success_before)
+        if success > best or (success == best and mean_loss_mw < self.best_loss_mw):
+            self.kept, self.best_loss_mw, self.best_success = self.applied, mean_loss_mw, success
             self.best_state = copy.deepcopy(policy.state_dict())
         self.round += 1
         return False
