@@ -1,7 +1,7 @@
 # case4661's default greedy step: on the DC model (greedy=none turns it off), with wider margins than activsg2000's
 # (at 0.95 x the limits a round that kept every validation snapshot overflowed 3 of 1,000 test snapshots), in short
-# rounds (the first round ends the step where it loses a validation snapshot) and without the cost critic (weighed
-# in at 4-64 it lost 0.2-26 % of the validation snapshots)
+# rounds that may go on through up to 5 rounds in a row losing validation snapshots (never kept), and without the
+# cost critic (weighed in at 4-64 it lost 0.2-26 % of the validation snapshots)
 defaults:
   - dc
   - _self_

@@ -84,13 +84,12 @@ def greedy_model(
 
 @dataclass
 class GreedyCourse:
-    """Which rounds of the greedy step stand. A round is kept while the policy solves at least as many validation
-    snapshots as before the first round, and is the best so far at lower mean losses; the first round that solves
-    fewer ends the course, unless retries are left: then it is undone and taken again with four times the cost
-    weight; or, without retries, unless ``patience`` is left: then the course goes on from it (it is never the
-    best), and a round that solves as many again gives the patience back. The best round solves the most
-    validation snapshots, at the lowest mean losses among those that solve as many. The policy ends at the best
-    kept round."""
+    """Which rounds of the greedy step stand. A round stands while the policy solves at least as many validation
+    snapshots as before the first round; the best such round (the most validation snapshots solved, then the
+    lowest mean losses) is kept. The first round that solves fewer ends the course, unless retries are left: then
+    it is undone and taken again with four times the cost weight; or, without retries, unless ``patience`` is
+    left: then the course goes on from it (it is never kept), and a round that stands again gives the patience
+    back. The policy ends at the best round."""
 
     total_updates: int
     rounds: int
