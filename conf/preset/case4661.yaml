@@ -13,8 +13,9 @@ exploration:
 env:
   batch_size: 64
   reward:
-    e1: 4.0               # above 1.5 x the nominal C_sys / E2 (gridrl.envs.transforms.safe_reward_floor)
-    e2: 1000.0            # MW of losses per unit of reward, for 786 MW of nominal losses
+    e1: 6.0               # above 1.5 x the nominal C_sys / E2 (gridrl.envs.transforms.safe_reward_floor)
+    e2: 250.0             # MW of losses per unit of reward, for 786 MW of nominal losses (also the loss term's
+                          #   weight against the loading penalty in the greedy step's DC objective)
 collector:
   total_frames: 200000
   frames_per_batch: 128
