@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import copy
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 from omegaconf import DictConfig
@@ -100,12 +100,15 @@ class GreedyCourse:
     best_state: dict
     patience: int = 0
     failed_in_a_row: int = 0
-    best_success: float = -1.0  # the best round's validation success (``success_before`` until a round beats it)
+    best_success: float = field(init=False)  # the best round's validation success (``success_before`` at first)
     round: int = 0
     done: int = 0  # updates taken, undone ones included
     applied: int = 0  # updates in the current policy
     kept: int = 0  # updates in the best policy
     stopped: bool = False
+
+    def __post_init__(self):
+        self.best_success = self.success_before
 
     def running(self) -> bool:
         return not self.stopped and self.round < self.rounds
@@ -131,8 +134,7 @@ class GreedyCourse:
             self.stopped = True
             return False
         self.failed_in_a_row = 0
-        best = max(self.best_success, self.success_before)
-        if success > best or (success == best and mean_loss_mw < self.best_loss_mw):
+        if success > self.best_success or (success == self.best_success and mean_loss_mw < self.best_loss_mw):
             self.kept, self.best_loss_mw, self.best_success = self.applied, mean_loss_mw, success
             self.best_state = copy.deepcopy(policy.state_dict())
         self.round += 1

@@ -60,11 +60,12 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
         demos = attach_demonstrations(cfg, setup)
         if resume is None:
             progress.bc = warm_start(cfg, setup, demos)
-    if cfg.get("init_from") is not None and resume is None:
+    init_from = cfg.get("init_from") is not None
+    if init_from and resume is None:
         progress.init = start_from_policy(cfg, setup)
     total = int(cfg.collector.total_frames)
     # random actions would only add overflows to a cloned or trained policy's first experience
-    started = setup.bc_data is not None or cfg.get("init_from") is not None
+    started = setup.bc_data is not None or init_from
     warmup_frames = 0 if started else int(cfg.collector.init_random_frames)
     random_frames = max(warmup_frames - progress.frames, 0)
     model = greedy_model(cfg, learner.consequences)
