@@ -7,6 +7,7 @@ max_snapshots: null       # null: the whole test split
 dataset: null             # a make_dataset folder whose test split (with oracle / optimum labels) is used instead
 policy_dtype: float32     # float16: save (and evaluate) the policies with float16 weights (large grids)
 save_policies: true       # false: a second split's report, whose policies are the first report's
+figures: true             # false: tables only, no Figs. 4-7 or training curves (a second split's report)
 torch_threads: 1          # decision times are reported for one thread, as in training
 hydra:
   run:

@@ -28,10 +28,11 @@ def main(cfg: DictConfig) -> None:
         dataset_path=to_absolute_path(str(cfg.dataset)) if cfg.dataset else None,
         policy_dtype=str(cfg.policy_dtype),
         save_policies=bool(cfg.save_policies),
+        figures=bool(cfg.figures),
         command="python recipes/evaluate.py " + " ".join(sys.argv[1:]),
     )
     print((out / "report.md").read_text())
-    print(f"written: {out}/report.md, report.json, agents.csv, {', '.join(report['figures'])}")
+    print(f"written: {out}/report.md, report.json, agents.csv" + "".join(f", {f}" for f in report["figures"]))
 
 
 if __name__ == "__main__":

@@ -12,6 +12,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import subprocess
@@ -159,6 +160,23 @@ def test_changed_config_is_refused_then_restarted(grid, tmp_path, monkeypatch, c
     fresh_train, fresh_test = generate_snapshots(grid, changed, progress=False)
     _assert_same(train, fresh_train)
     _assert_same(test, fresh_test)
+
+
+def test_other_scenario_is_refused_and_recorded(grid, tmp_path, monkeypatch):
+    """A work folder made under other sampling settings (here the HVDC schedule) is not resumed; the finished
+    dataset's meta records the settings its snapshots come from."""
+    out = tmp_path / "ds"
+    killed = _fail_after(monkeypatch, 2)
+    with pytest.raises(killed):
+        make_dataset(grid, DatasetConfig(**FOUR), out_dir=out, progress=False)
+    monkeypatch.undo()
+    other = dataclasses.replace(grid, scenario=dataclasses.replace(grid.scenario, hvdc_scale=0.7))
+    with pytest.raises(DatasetResumeError, match=r"another scenario .*'hvdc_scale': 1\.0.*'hvdc_scale': 0\.7"):
+        make_dataset(other, DatasetConfig(**FOUR), out_dir=out, progress=False)
+    assert len(list(work_dir_of(out).glob("chunk_*"))) == 2, "a refused run touched the work folder"
+    _, _, meta = make_dataset(other, DatasetConfig(**FOUR), out_dir=out, progress=False, restart=True)
+    assert meta["scenario"]["hvdc_scale"] == 0.7 and meta["scenario"]["load_scale"] == [0.9, 1.1]
+    assert json.loads((out / "meta.json").read_text())["scenario"] == meta["scenario"]
 
 
 def test_other_grid_or_version_is_refused(grid, tmp_path, monkeypatch):

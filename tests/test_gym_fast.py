@@ -155,16 +155,19 @@ def ieee39_dataset():
 
 @pytest.fixture(scope="module")
 def shed_and_outage_grid(tmp_path_factory):
-    """ieee39 with five controllable loads and a line out in 30 % of the snapshots: the paths the bundled
-    grids leave out (shedding in eq. 18, contingency masks on the solver)."""
+    """ieee39 with five controllable loads, a line out in 30 % of the snapshots and the HVDC infeed scheduled at
+    80 %: the paths the bundled grids leave out (shedding in eq. 18, contingency masks on the solver, the
+    plants covering the schedule's change)."""
     overlay = (GRID_CONF / "ieee39.yaml").read_text()
     overlay = overlay.replace("name: ieee39", "name: ieee39_shed").replace("case: case39.m", f"case: {CASE39}")
     overlay = overlay.replace("{buses: none,", "{buses: [3, 4, 7, 8, 20],")
     overlay = overlay.replace("line_outage_probability: 0.0", "line_outage_probability: 0.3")
+    overlay = overlay.replace("hvdc_scale: 1.0", "hvdc_scale: 0.8")
     path = tmp_path_factory.mktemp("grid") / "ieee39_shed.yaml"
     path.write_text(overlay)
     grid = load_grid(str(path))
     assert len(grid.controllable_loads) == 5 and grid.scenario.line_outage_probability == 0.3
+    assert grid.scenario.hvdc_scale == 0.8
     return grid
 
 

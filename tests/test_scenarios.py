@@ -14,6 +14,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -36,6 +37,7 @@ from gridrl.scenarios.dataset import (
     save_dataset,
 )
 from gridrl.scenarios.oracle import RedispatchOracle, admittance_matrix, loss_sensitivities
+from gridrl.scenarios.problem import ControlProblem
 from gridrl.scenarios.sampler import SnapshotSampler
 
 REPO = Path(__file__).resolve().parents[1]
@@ -184,6 +186,23 @@ def test_lost_mw_per_pole(grid, batch):
     np.testing.assert_allclose(batch.lost_mw[mono], hvdc.p_mw / hvdc.poles)
     np.testing.assert_allclose(batch.lost_mw[bi], hvdc.p_mw)
     np.testing.assert_allclose(batch.pre_hvdc_p_mw[:, 0] - batch.hvdc_p_mw[:, 0], batch.lost_mw)
+
+
+@pytest.mark.parametrize("hvdc_scale", [0.7, 1.2])
+def test_hvdc_schedule_scales_infeed_and_loss(grid, hvdc_scale):
+    """``scenario.hvdc_scale``: the infeed runs at that share of its overlay p_mw before the block, a block loses
+    that share of its poles' power, and the plants cover the schedule's change (the pre-disturbance state is
+    balanced, its generation moved by the schedule's change from the same loads at scale 1)."""
+    hvdc = grid.hvdc[0]
+    scaled = dataclasses.replace(grid, scenario=dataclasses.replace(grid.scenario, hvdc_scale=hvdc_scale))
+    base = SnapshotSampler(ControlProblem(grid)).sample(64, np.random.default_rng(3))
+    batch = SnapshotSampler(ControlProblem(scaled)).sample(64, np.random.default_rng(3))
+    np.testing.assert_array_equal(batch.load_p_mw, base.load_p_mw)  # the same draws
+    np.testing.assert_allclose(batch.pre_hvdc_p_mw[:, 0], hvdc_scale * hvdc.p_mw)
+    np.testing.assert_allclose(batch.lost_mw, hvdc_scale * base.lost_mw)
+    assert batch.pre.converged.all() and np.abs(batch.pre.freq_dev_hz).max() < 0.01
+    moved = batch.pre.gen_p_mw.sum(axis=1) - base.pre.gen_p_mw.sum(axis=1)
+    np.testing.assert_allclose(moved, (1.0 - hvdc_scale) * hvdc.p_mw, rtol=0.05)
 
 
 def test_primary_response_covers_lost_power(batch):

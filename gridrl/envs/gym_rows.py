@@ -249,6 +249,11 @@ class RowSampler:
         self.hvdc_p_mw = np.array([h.p_mw for h in g.hvdc])
         self.hvdc_poles = np.array([h.poles for h in g.hvdc])
         self.pre_hvdc_p_mw = nominal.hvdc_p_mw[None].copy()
+        self.hvdc_moved_mw = 0.0  # what the infeeds' schedule moved from nominal, covered by the plants
+        if g.scenario.hvdc_scale != 1.0:
+            self.hvdc_p_mw = self.hvdc_p_mw * g.scenario.hvdc_scale
+            self.pre_hvdc_p_mw = nominal.hvdc_p_mw[None] * g.scenario.hvdc_scale
+            self.hvdc_moved_mw = float(nominal.hvdc_p_mw.sum() - self.pre_hvdc_p_mw.sum())
         self.gen_p_mw = np.zeros((1, g.n_gen))
         self.flat = flat_start(p) if sampler.warm_start == "flat" else None
         self.candidates: np.ndarray | None = None  # branch rows a snapshot may take out (drawn on first need)
@@ -262,6 +267,8 @@ class RowSampler:
         load_sum_mw = float(row.load_p_mw.sum())
         demand_ratio = load_sum_mw / self.nominal_load_sum_mw
         delta_mw = load_sum_mw - self.nominal_load_sum_mw + self.nominal_loss_mw * (demand_ratio * demand_ratio - 1.0)
+        if self.hvdc_moved_mw:
+            delta_mw = delta_mw + self.hvdc_moved_mw
         headroom, total = (self.up_mw, self.up_total_mw) if delta_mw >= 0 else (self.down_mw, self.down_total_mw)
         step = math.copysign(min(abs(delta_mw), total), delta_mw)
         np.multiply(step / total if total > 0 else 0.0, headroom, out=self.gen_p_mw)

@@ -149,6 +149,7 @@ class ScenarioConfig:
     monopole_probability: float = 0.5  # the rest are bipole blocks
     line_outage_probability: float = 0.0
     outage_candidates: tuple[int, ...] = ()  # branch rows; empty: every non-monitored branch
+    hvdc_scale: float = 1.0  # every HVDC infeed's scheduled level before the block, times its overlay p_mw
 
 
 @dataclass(frozen=True)

@@ -300,4 +300,5 @@ def scenario_config(spec: ScenarioSpec, branches: BranchIndex, monitored: Sequen
         monopole_probability=spec.monopole_probability,
         line_outage_probability=probability,
         outage_candidates=tuple(rows),
+        hvdc_scale=spec.hvdc_scale,
     )

@@ -36,7 +36,7 @@ _HVDC_KEYS = {"name", "bus", "p_mw", "poles"}
 HVDC_DISPLACES = ("area", "system", "none")
 _LIMIT_KEYS = {"rule", "margin_mw", "scale"}
 _CONTROLLABLE_KEYS = {"buses", "max_shed_fraction"}
-_SCENARIO_KEYS = {"load_scale", "monopole_probability", "line_outage_probability", "outage_candidates"}
+_SCENARIO_KEYS = {"load_scale", "monopole_probability", "line_outage_probability", "outage_candidates", "hvdc_scale"}
 _MONITORED_KEYS = {"ties", "flowgates"}
 _FLOWGATE_KEYS = {"name", "into_area", "branches"}
 
@@ -61,6 +61,7 @@ class ScenarioSpec:
     monopole_probability: float
     line_outage_probability: float
     outage_candidates: list
+    hvdc_scale: float
 
 
 @dataclass(frozen=True)
@@ -198,7 +199,7 @@ def _read_limits(where: str, spec: Any) -> LimitRule:
 
 def _read_scenario(where: str, spec: Any) -> ScenarioSpec:
     """``scenario:``: the load scale range [low, high], the monopole and line-outage probabilities, the
-    outage candidates (a list; each checked against the case)."""
+    outage candidates (a list; each checked against the case), the HVDC infeeds' scheduled level."""
     sc = as_mapping(where, "scenario", spec, _SCENARIO_KEYS)
     load_scale = sc.get("load_scale", [0.9, 1.1])
     if not is_list(load_scale) or len(load_scale) != 2:
@@ -225,6 +226,7 @@ def _read_scenario(where: str, spec: Any) -> ScenarioSpec:
         monopole_probability=monopole_probability,
         line_outage_probability=line_outage_probability,
         outage_candidates=as_list(where, "scenario.outage_candidates", sc.get("outage_candidates")),
+        hvdc_scale=as_number(where, "scenario.hvdc_scale", sc.get("hvdc_scale", 1.0), low=0, low_open=True),
     )
 
 

@@ -70,17 +70,17 @@ AGENT_FIELDS = (
 
 def _test_split(cfg: DictConfig, grid, problem: ControlProblem, dataset_path, max_snapshots: int | None):
     """The first ``max_snapshots`` of the runs' test split (or of ``dataset_path``'s), refused without oracle
-    labels."""
+    labels, and the sampling settings its meta records (None for a split made before they were recorded)."""
     if dataset_path is not None:  # another labelled test split of the same grid layout (fingerprint-checked)
         cfg.dataset.path = str(dataset_path)
-    test, _ = eval_dataset(cfg, grid, problem)
+    test, meta = eval_dataset(cfg, grid, problem)
     if "oracle" not in test.keys():
         raise InputError(
             f"{cfg.dataset.path or 'the cached test split'}: the test split has no oracle labels; "
             "generate it with oracle=true (make_dataset) or dataset.oracle=true (train)"
         )
     n = test.batch_size[0] if max_snapshots is None else min(int(max_snapshots), test.batch_size[0])
-    return test[:n]
+    return test[:n], meta.get("scenario")
 
 
 def _relative_to_cwd(path: str) -> str:
@@ -98,6 +98,7 @@ def make_report(
     dataset_path: str | Path | None = None,
     policy_dtype: str = "float32",
     ensemble_validation: str = "all",
+    figures: bool = True,
 ) -> dict:
     """Evaluate every run under ``run_paths`` (``find_runs``: training runs or saved policies) on its test split
     and write the report into ``out_dir``.
@@ -110,6 +111,8 @@ def make_report(
     float16 weights (``half_weights``; for activsg2000's 9,634 x 512 projection) and evaluates those
     policies throughout; each agent row then says how its decisions differ from the float32 policy's.
     ``ensemble_validation``: the validated ensemble's ``EnsembleDecider(validation=)`` (``"all"`` or ``"ranked"``).
+    ``figures=False``: the tables alone, without Figs. 4-7 and the training curves (a second split's report,
+    whose training records are the first report's).
     """
     if policy_dtype not in ("float32", "float16"):
         raise InputError(f"policy_dtype: expected 'float32' or 'float16', got {policy_dtype!r}")
@@ -123,7 +126,7 @@ def make_report(
     # repository), checked against the policy file's grid fingerprint
     grid = policy_grid(runs[0].state, runs[0].path)
     problem = ControlProblem(grid, freq_tolerance_hz=float(cfg.env.freq_tolerance_hz))
-    test = _test_split(cfg, grid, problem, dataset_path, max_snapshots)
+    test, scenario = _test_split(cfg, grid, problem, dataset_path, max_snapshots)
     n = test.batch_size[0]
     ref = References.of(test)
     if ref is None:
@@ -155,17 +158,19 @@ def make_report(
     records = [e.record for e in evaluations]
     curves = training_curves(agents, records)
     out_dir.mkdir(parents=True, exist_ok=True)  # only now: refused input leaves no folder behind
-    figures = paper_figures(out_dir, agents, curves, per, oracle_diff, optimum_diff)
+    names = paper_figures(out_dir, agents, curves, per, oracle_diff, optimum_diff) if figures else []
     if save_policies:
         _save_policies(out_dir / "policies", evaluations)
-    write_training_log(out_dir / "training_curves.csv", agents, records)
-    if lambda_cost_figure(out_dir / "training_curves.csv", out_dir / LAMBDA_COST_FIGURE):
-        figures.append(LAMBDA_COST_FIGURE)
+    if figures:
+        write_training_log(out_dir / "training_curves.csv", agents, records)
+        if lambda_cost_figure(out_dir / "training_curves.csv", out_dir / LAMBDA_COST_FIGURE):
+            names.append(LAMBDA_COST_FIGURE)
     for agent in agents:
         agent["path"] = _relative_to_cwd(agent["path"])
     report = {
         "grid": grid.name,
         "test_snapshots": n,
+        "scenario": scenario,
         "freq_tolerance_hz": problem.freq_tolerance_hz,
         "hardware": hardware(),
         "powerflow_algorithm": problem.engine.algorithm,
@@ -174,7 +179,7 @@ def make_report(
         "policy_dtype": policy_dtype,
         "agents": agents,
         "baselines": baselines,
-        "figures": figures,
+        "figures": names,
     }
     (out_dir / "report.json").write_text(json.dumps(report, indent=2, default=float))
     with open(out_dir / "agents.csv", "w", newline="") as f:

@@ -114,6 +114,26 @@ PAPER_FIGURES = (
 )
 
 
+def scenario_sentence(scenario: dict | None) -> str:
+    """What a split's snapshots were sampled with (a dataset meta's ``scenario``), in one sentence."""
+    if not scenario:
+        return ""
+    low, high = (100 * x for x in scenario["load_scale"])
+    outages = scenario["line_outage_probability"]
+    candidates = scenario["outage_candidates"]
+    return (
+        f"Sampled with every load at {low:.0f}-{high:.0f} % of nominal, "
+        f"{100 * scenario['monopole_probability']:.0f} % single-pole blocks, "
+        + (
+            f"one branch out in {100 * outages:.0f} % of snapshots "
+            f"({f'{len(candidates)} listed candidates' if candidates else 'any non-monitored, non-islanding branch'}), "
+            if outages
+            else "no branch outage, "
+        )
+        + f"HVDC infeeds scheduled at {100 * scenario['hvdc_scale']:.0f} % of their rating."
+    )
+
+
 def report_markdown(report: dict, counts: dict) -> str:
     """``report.md`` of a report dict (``make_report``'s) and Table III's overflow counts per decision maker
     (name -> (N,) counts)."""
@@ -123,7 +143,8 @@ def report_markdown(report: dict, counts: dict) -> str:
     lines += [
         f"{report['test_snapshots']} held-out test snapshots; success = converged, no monitored element above "
         f"its limit and |delta f| <= {report['freq_tolerance_hz']} Hz. Decision times on {report['hardware']}"
-        + (f", power flows by {report['powerflow_algorithm']}." if report.get("powerflow_algorithm") else "."),
+        + (f", power flows by {report['powerflow_algorithm']}." if report.get("powerflow_algorithm") else ".")
+        + (f" {scenario_sentence(report.get('scenario'))}" if report.get("scenario") else ""),
         "",
         "## Table II: testing results",
         "",

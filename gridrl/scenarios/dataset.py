@@ -72,6 +72,7 @@ from gridrl.scenarios.dataset_config import (
     DatasetResumeError,
     chunk_plan,
     grid_fingerprint,
+    scenario_identity,
 )
 from gridrl.scenarios.dataset_store import assemble, load_dataset, save_dataset
 from gridrl.scenarios.dataset_work import open_work_dir, work_dir_of
@@ -231,7 +232,14 @@ def make_dataset(
     optimum = make_optimum(problem) if config.optimum else None  # refused before any work when missing
     fingerprint = grid_fingerprint(problem)
     plan = chunk_plan(config)
-    manifest = {"version": DATASET_VERSION, "grid": grid.name, "fingerprint": fingerprint, "config": config.identity()}
+    scenario = scenario_identity(grid.scenario)
+    manifest = {
+        "version": DATASET_VERSION,
+        "grid": grid.name,
+        "fingerprint": fingerprint,
+        "config": config.identity(),
+        "scenario": scenario,
+    }
     done: set[int] = set()
     if out_dir is None:
         parts, stats = _solve_chunks(
@@ -259,6 +267,7 @@ def make_dataset(
         "limits_mw": problem.limit_mw.tolist(),
         "monitored": [m.name for m in grid.monitored],
         "config": dataclasses.asdict(config),
+        "scenario": scenario,
         "n_train": n_train,
         "n_test": config.test_size,
         "labels": {

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from gridrl.errors import InputError
+from gridrl.grid import ScenarioConfig
 from gridrl.scenarios.problem import ControlProblem
 
 # 2: setpoints clipped to unit limits, oracle labels honour them, angles referenced
@@ -166,6 +167,20 @@ def chunk_plan(config: DatasetConfig) -> list[Chunk]:
             label_from = int(np.clip(n_train - start, 0, size))
         plan.append(Chunk(index, start, size, label_from))
     return plan
+
+
+def scenario_identity(sc: ScenarioConfig) -> dict:
+    """The sampling settings a dataset's snapshots come from (a grid's ``scenario``): recorded in its meta and
+    work folder, so that a split made for another load range, outage rate or HVDC level says so and is never
+    resumed under other settings. ``outage_candidates``: branch rows (empty: the default rule,
+    ``Grid.outage_candidate_rows``)."""
+    return {
+        "load_scale": [sc.load_scale_low, sc.load_scale_high],
+        "monopole_probability": sc.monopole_probability,
+        "line_outage_probability": sc.line_outage_probability,
+        "outage_candidates": list(sc.outage_candidates),
+        "hvdc_scale": sc.hvdc_scale,
+    }
 
 
 def grid_fingerprint(problem: ControlProblem) -> str:

@@ -1,7 +1,7 @@
 """A dataset's work folder, ``<out_dir>.work``: the finished chunks of a run, each one file written
-whole or not at all, next to ``work.json`` (the dataset version, grid fingerprint and config that
-made them); a run with the same manifest resumes from them, one with another is refused or, on
-request, starts afresh."""
+whole or not at all, next to ``work.json`` (the dataset version, grid fingerprint, config and sampling
+settings that made them); a run with the same manifest resumes from them, one with another is refused
+or, on request, starts afresh."""
 
 from __future__ import annotations
 
@@ -66,6 +66,8 @@ def _manifest_diff(made: dict, wanted: dict) -> str:
         return (
             f"grid ({made.get('grid')} {made.get('fingerprint')}, this one is {wanted['grid']} {wanted['fingerprint']})"
         )
+    if made.get("scenario") != wanted["scenario"]:
+        return f"scenario ({made.get('scenario')}, this one is {wanted['scenario']})"
     old, new = made.get("config", {}), wanted["config"]
     keys = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
     return "config (" + ", ".join(f"{k}={old.get(k)!r}, now {new.get(k)!r}" for k in keys) + ")"

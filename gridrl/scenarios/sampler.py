@@ -1,8 +1,9 @@
 """Disturbance snapshots: load perturbation, re-dispatch, HVDC block (and optional line outage).
 
 A snapshot's life:
-  1. every load scaled independently by U(low, high) (P and Q alike), generators re-dispatched to the
-     new demand in proportion to their headroom, solved: the *pre-disturbance* state, whose solved
+  1. every load scaled independently by U(low, high) (P and Q alike), the HVDC infeeds at their scheduled
+     level (``scenario.hvdc_scale`` times nominal), generators re-dispatched to the new demand and
+     schedule in proportion to their headroom, solved: the *pre-disturbance* state, whose solved
      generator outputs become the setpoints;
   2. one HVDC infeed blocked: a monopole (``p_mw / poles`` lost) or the bipole (all of it), solved
      with primary response only: the *post-disturbance* state the agent observes;
@@ -144,6 +145,10 @@ class SnapshotSampler:
         demand_ratio = load_p.sum(axis=1) / nominal.load_p_mw.sum()
         loss_change = nominal.result.loss_mw[0] * (demand_ratio**2 - 1.0)
         delta = load_p.sum(axis=1) - nominal.load_p_mw.sum() + loss_change
+        hvdc_pre_mw = nominal.hvdc_p_mw
+        if sc.hvdc_scale != 1.0:  # the plants cover what the infeeds' schedule moved from nominal
+            hvdc_pre_mw = nominal.hvdc_p_mw * sc.hvdc_scale
+            delta = delta + (nominal.hvdc_p_mw.sum() - hvdc_pre_mw.sum())
         gen_p = share_change(np.repeat(nominal.gen_p_mw[None], n, axis=0), delta, g.gen_p_min_mw, g.gen_p_max_mw)
         outage = np.full(n, -1, dtype=np.int64)
         if sc.line_outage_probability > 0:
@@ -157,9 +162,11 @@ class SnapshotSampler:
         monopole = rng.random(n) < sc.monopole_probability
         poles = np.array([h.poles for h in g.hvdc])[blocked]
         p_hvdc = np.array([h.p_mw for h in g.hvdc])[blocked]
+        if sc.hvdc_scale != 1.0:
+            p_hvdc = p_hvdc * sc.hvdc_scale
         blocked_poles = np.where(monopole & (poles > 1), 1, poles)
         lost = p_hvdc * blocked_poles / poles
-        hvdc_pre = np.repeat(nominal.hvdc_p_mw[None], n, axis=0)
+        hvdc_pre = np.repeat(hvdc_pre_mw[None], n, axis=0)
         hvdc_post = hvdc_pre.copy()
         hvdc_post[np.arange(n), blocked] -= lost
         return dict(

@@ -3,13 +3,22 @@ generated with the run's settings and cached) and the greedy step's validation s
 
 from __future__ import annotations
 
+import hashlib
 import json
 from pathlib import Path
 
 from omegaconf import DictConfig
 from tensordict import TensorDict
 
-from gridrl.scenarios.dataset import DATASET_VERSION, DatasetConfig, grid_fingerprint, load_dataset, make_dataset
+from gridrl.grid import ScenarioConfig
+from gridrl.scenarios.dataset import (
+    DATASET_VERSION,
+    DatasetConfig,
+    grid_fingerprint,
+    load_dataset,
+    make_dataset,
+    scenario_identity,
+)
 from gridrl.scenarios.problem import ControlProblem
 from gridrl.training.checkpoint import CheckpointMismatchError
 
@@ -23,7 +32,10 @@ def eval_dataset(cfg: DictConfig, grid, problem: ControlProblem | None = None):
     if cfg.dataset.path:
         out = Path(cfg.dataset.path)
     else:
-        out = Path(cfg.dataset.cache_dir) / f"{grid.name}_test{cfg.dataset.n_test}_s{cfg.dataset.seed}"
+        out = (
+            Path(cfg.dataset.cache_dir)
+            / f"{grid.name}_test{cfg.dataset.n_test}_s{cfg.dataset.seed}{_scenario_tag(grid)}"
+        )
         config = DatasetConfig(
             n_snapshots=int(cfg.dataset.n_test) + 1,
             test_size=int(cfg.dataset.n_test),
@@ -46,7 +58,7 @@ def validation_split(cfg: DictConfig, problem: ControlProblem) -> TensorDict:
     """``greedy.validation`` snapshots of the training distribution drawn with their own seed (neither the
     test split's nor the run's), cached beside the test split: what the greedy improvement is checked on."""
     n, seed = int(cfg.greedy.validation), 1_000_000 + int(cfg.seed)
-    out = Path(cfg.dataset.cache_dir) / f"{problem.grid.name}_val{n}_s{seed}"
+    out = Path(cfg.dataset.cache_dir) / f"{problem.grid.name}_val{n}_s{seed}{_scenario_tag(problem.grid)}"
     config = DatasetConfig(
         n_snapshots=n + 1,
         test_size=n,
@@ -58,15 +70,24 @@ def validation_split(cfg: DictConfig, problem: ControlProblem) -> TensorDict:
     return cached_split(problem.grid, out, config, grid_fingerprint(problem))[1]
 
 
+def _scenario_tag(grid) -> str:
+    """A cached split's name suffix: empty for the default sampling settings (``ScenarioConfig()``), else a
+    hash of the grid's (runs with outages or another load range keep their own splits)."""
+    scenario = scenario_identity(grid.scenario)
+    if scenario == scenario_identity(ScenarioConfig()):
+        return ""
+    return "_sc" + hashlib.sha256(json.dumps(scenario).encode()).hexdigest()[:8]
+
+
 def cached_split(grid, out: Path, config: DatasetConfig | None, fingerprint: str | None):
     """``load_dataset(out)``, made first with ``config`` (None: a saved dataset, used as it is) where the
     cached one is missing or was made by another dataset version, grid layout or settings."""
-    if config is not None and not _cache_is_current(out, config, fingerprint):
+    if config is not None and not _cache_is_current(grid, out, config, fingerprint):
         make_dataset(grid, config, out_dir=out, progress=False, restart=True)
     return load_dataset(out)
 
 
-def _cache_is_current(out: Path, config: DatasetConfig, fingerprint: str | None) -> bool:
+def _cache_is_current(grid, out: Path, config: DatasetConfig, fingerprint: str | None) -> bool:
     meta_file = out / "meta.json"
     if not meta_file.is_file():
         return False
@@ -76,5 +97,6 @@ def _cache_is_current(out: Path, config: DatasetConfig, fingerprint: str | None)
     return (
         meta.get("version") == DATASET_VERSION
         and made == wanted
+        and meta.get("scenario") == scenario_identity(grid.scenario)
         and (fingerprint is None or meta.get("fingerprint") == fingerprint)
     )

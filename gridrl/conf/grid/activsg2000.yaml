@@ -26,3 +26,4 @@ scenario:
   load_scale: [0.9, 1.1]
   monopole_probability: 0.5
   line_outage_probability: 0.0
+  hvdc_scale: 1.0     # the HVDC infeeds' scheduled level before a block, times their p_mw

@@ -1,0 +1,247 @@
+"""The drift study: a report's agents, unchanged, on test splits sampled away from their training distribution
+(loads below and above the trained 90-110 %, branch outages they never saw, HVDC infeeds scheduled below or above
+their rating), each split evaluated like the report's own (``make_report``), then summarised in one table and one
+figure against load level.
+
+A split is the grid with its ``scenario`` changed (``DriftSplit.changes``: ``load_scale``,
+``line_outage_probability``, ``hvdc_scale``); its snapshots, oracle and optimum labels come from ``make_dataset``
+with the same settings, which is what ``DriftSplit.make_dataset_command`` prints.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from gridrl.errors import InputError
+from gridrl.grid import Grid
+from gridrl.report.paper import make_report
+from gridrl.report.tables import scenario_sentence
+from gridrl.scenarios.dataset import DatasetConfig, grid_fingerprint
+from gridrl.scenarios.problem import ControlProblem
+from gridrl.training.splits import cached_split
+
+#: the scenario keys a split may change, and how each is written in a make_dataset override
+SCENARIO_KEYS = ("load_scale", "line_outage_probability", "hvdc_scale")
+DRIFT_FIGURE = "drift_load_level.png"
+
+
+@dataclass(frozen=True)
+class DriftSplit:
+    """One test split away from the training distribution: its name and the scenario settings it changes."""
+
+    name: str
+    changes: dict
+
+    def grid(self, grid: Grid) -> Grid:
+        """``grid`` with this split's scenario."""
+        unknown = sorted(set(self.changes) - set(SCENARIO_KEYS))
+        if unknown:
+            raise InputError(f"drift split {self.name!r}: unknown scenario keys {unknown}; expected {SCENARIO_KEYS}")
+        values = dict(self.changes)
+        if "load_scale" in values:
+            low, high = (float(x) for x in values.pop("load_scale"))
+            if not 0 < low <= high:
+                raise InputError(f"drift split {self.name!r}: load_scale {[low, high]}: expected 0 < low <= high")
+            values.update(load_scale_low=low, load_scale_high=high)
+        if not 0 <= float(values.get("line_outage_probability", 0.0)) <= 1:
+            raise InputError(f"drift split {self.name!r}: line_outage_probability must lie in [0, 1]")
+        if float(values.get("hvdc_scale", 1.0)) <= 0:
+            raise InputError(f"drift split {self.name!r}: hvdc_scale must be positive")
+        return dataclasses.replace(grid, scenario=dataclasses.replace(grid.scenario, **values))
+
+    def make_dataset_command(self, grid_name: str, config: DatasetConfig, out_dir: str) -> str:
+        overrides = " ".join(
+            f"grid.scenario.{k}=[{','.join(f'{x:g}' for x in v)}]" if k == "load_scale" else f"grid.scenario.{k}={v:g}"
+            for k, v in self.changes.items()
+        )
+        return (
+            f"python recipes/make_dataset.py grid={grid_name} n_snapshots={config.n_snapshots} "
+            f"test_size={config.test_size} seed={config.seed} chunk_size={config.chunk_size} "
+            f"oracle_preset={config.oracle_preset} optimum={str(config.optimum).lower()} {overrides} out_dir={out_dir}"
+        )
+
+
+def split_dataset(grid: Grid, split: DriftSplit, config: DatasetConfig, out_dir: Path) -> dict:
+    """The split's dataset in ``out_dir`` (made where missing or made by other settings); its meta."""
+    drifted = split.grid(grid)
+    _, _, meta = cached_split(drifted, out_dir, config, grid_fingerprint(ControlProblem(drifted)))
+    return meta
+
+
+def _shown(path: Path) -> str:
+    """``path`` relative to the working folder when it lies under it (the commands a user retypes)."""
+    return os.path.relpath(path) if path.resolve().is_relative_to(Path.cwd()) else str(path)
+
+
+def _range(values: list[float], fmt: str) -> str:
+    values = [v for v in values if np.isfinite(v)]  # an agent that solves nothing has no share
+    if not values:
+        return "-"
+    lo, hi = min(values), max(values)
+    return format(lo, fmt) if np.isclose(lo, hi) else f"{format(lo, fmt)}-{format(hi, fmt)}"
+
+
+def _percent_range(values: list[float]) -> str:
+    return _range([100 * v for v in values], ".2f") + " %" if values else "-"
+
+
+def summary_row(name: str, report: dict) -> dict:
+    """The drift table's figures of one split's report: per algorithm the agents' success and optimum share
+    (ranges over seeds), the validated ensemble's, its fallback share and executed unsafe decisions."""
+    row = {"split": name, "sampled": scenario_sentence(report.get("scenario")), "snapshots": report["test_snapshots"]}
+    for algo in ("ssac", "sac"):
+        agents = [a for a in report["agents"] if a["algo"] == algo]
+        row[f"{algo}_success"] = [a["success_rate"] for a in agents]
+        row[f"{algo}_share"] = [a["optimum_share"] for a in agents if a.get("optimum_share") is not None]
+    by_label = {b["label"]: b for b in report["baselines"]}
+    ensemble = next((b for label, b in by_label.items() if label.startswith("validated ensemble")), None)
+    benchmark = next(b for label, b in by_label.items() if label.startswith("benchmark"))
+    optimum = next((b for label, b in by_label.items() if label.startswith("AC-OPF optimum")), None)
+    row["benchmark_overflow"] = 1.0 - benchmark["success_rate"]
+    row["optimum_solved"] = optimum["success_rate"] if optimum else None
+    if ensemble:
+        sources = ensemble.get("decisions_by_source", {})
+        row["ensemble_success"] = ensemble["success_rate"]
+        row["ensemble_share"] = ensemble.get("optimum_share")
+        row["fallback"] = 1.0 - sources.get("agent", 0) / max(sum(sources.values()), 1)
+        row["unsafe_executed"] = ensemble.get("overflow_where_reference_feasible")
+    return row
+
+
+def drift_markdown(rows: list[dict]) -> str:
+    head = (
+        "| split | snapshots | benchmark unsolved | optimum solves | SSAC success | SSAC share of the optimum's "
+        "reduction | SAC success | SAC share | ensemble success | ensemble share | ensemble fallback | executed "
+        "overflows where the optimum is feasible |\n" + "|---" * 12 + "|"
+    )
+
+    def pct(v):
+        return "-" if v is None else f"{100 * v:.2f} %"
+
+    lines = [head]
+    for r in rows:
+        lines.append(
+            f"| {r['split']} | {r['snapshots']} | {pct(r['benchmark_overflow'])} | {pct(r['optimum_solved'])} | "
+            f"{_percent_range(r['ssac_success'])} | {_range(r['ssac_share'], '.3f')} | "
+            f"{_percent_range(r['sac_success'])} | "
+            f"{_range(r['sac_share'], '.3f')} | {pct(r.get('ensemble_success'))} | "
+            f"{'-' if r.get('ensemble_share') is None else format(r['ensemble_share'], '.3f')} | "
+            f"{pct(r.get('fallback'))} | {r.get('unsafe_executed', '-')} |"
+        )
+    return "\n".join(lines)
+
+
+def load_level_figure(points: list[tuple[float, dict]], path: Path) -> None:
+    """Success and optimum share against the split's mean load level, per SSAC / SAC seed and the ensemble."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    points = sorted(points, key=lambda p: p[0])
+    x = [100 * level for level, _ in points]
+    fig, (ax_success, ax_share) = plt.subplots(1, 2, figsize=(10, 3.6))
+    for algo, color in (("ssac", "tab:blue"), ("sac", "tab:orange")):
+        n = min(len(r[f"{algo}_success"]) for _, r in points)
+        for k in range(n):
+            label = algo.upper() + " seeds" if k == 0 else None
+            ax_success.plot(x, [100 * r[f"{algo}_success"][k] for _, r in points], color=color, alpha=0.5, label=label)
+            if all(len(r[f"{algo}_share"]) > k for _, r in points):
+                ax_share.plot(x, [r[f"{algo}_share"][k] for _, r in points], color=color, alpha=0.5, label=label)
+    if all(r.get("ensemble_success") is not None for _, r in points):
+        ax_success.plot(x, [100 * r["ensemble_success"] for _, r in points], "k-o", label="validated ensemble")
+        ax_share.plot(x, [r["ensemble_share"] for _, r in points], "k-o", label="validated ensemble")
+    ax_success.set(xlabel="mean load level (% of nominal)", ylabel="success (%)", title="success")
+    ax_share.set(xlabel="mean load level (% of nominal)", ylabel="share", title="share of the optimum's loss reduction")
+    for ax in (ax_success, ax_share):
+        ax.axvspan(90, 110, color="0.9", zorder=0, label="trained on")
+        ax.grid(alpha=0.3)
+    ax_share.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def drift_study(
+    grid: Grid,
+    report_dir: str | Path,
+    splits: list[DriftSplit],
+    config: DatasetConfig,
+    data_dir: str | Path,
+    out_dir: str | Path,
+    ensemble_validation: str = "all",
+) -> list[dict]:
+    """Evaluate ``report_dir``'s agents (and its validated ensemble) on each split (made in ``data_dir`` where
+    missing) into ``out_dir/<split>/``; write ``out_dir/README.md`` (the table, the commands) and the load-level
+    figure; returns the table's rows, the report's own test split first."""
+    report_dir, out_dir, data_dir = Path(report_dir), Path(out_dir), Path(data_dir)
+    own = report_dir / "report.json"
+    if not own.is_file():
+        raise InputError(f"{own}: no report there (recipes/evaluate.py writes one)")
+    names = [s.name for s in splits]
+    if len(set(names)) != len(names):
+        raise InputError(f"drift splits: names repeat in {names}")
+    for split in splits:  # every split's settings checked before any work
+        split.grid(grid)
+    own_report = json.loads(own.read_text())
+    rows = [summary_row("trained distribution (the report's split)", own_report)]
+    points = [(1.0, rows[0])]
+    commands = []
+    for split in splits:
+        dataset = data_dir / f"{grid.name}_drift_{split.name}"
+        meta = split_dataset(grid, split, config, dataset)
+        report_out = out_dir / split.name
+        command = (
+            f"python recipes/evaluate.py runs=[{_shown(report_dir)}] out={_shown(report_out)} "
+            f"dataset={_shown(dataset)} ensemble_validation={ensemble_validation} save_policies=false figures=false"
+        )
+        report = make_report(
+            [report_dir],
+            report_out,
+            dataset_path=dataset,
+            save_policies=False,
+            figures=False,
+            ensemble_validation=ensemble_validation,
+            command=command,
+        )
+        rows.append(summary_row(split.name, report))
+        commands += [split.make_dataset_command(grid.name, config, _shown(dataset)), command]
+        low, high = meta["scenario"]["load_scale"]
+        if set(split.changes) == {"load_scale"}:
+            points.append(((low + high) / 2, rows[-1]))
+    out_dir.mkdir(parents=True, exist_ok=True)
+    figure = len(points) > 1
+    if figure:
+        load_level_figure(points, out_dir / DRIFT_FIGURE)
+    lines = [
+        f"# Drift study: {grid.name}",
+        "",
+        f"The agents of [the report]({Path('..') / 'report.md'}) and its validated ensemble, unchanged, on test "
+        "splits sampled away from their training distribution. Share: of the AC optimum's loss reduction against "
+        "the benchmark, on the snapshots the optimum solves; fallback: decisions the ensemble left to the oracle "
+        "or the benchmark.",
+        "",
+        drift_markdown(rows),
+        "",
+    ]
+    lines += [f"- **{r['split']}**: {r['sampled']}" for r in rows[1:]]
+    if figure:
+        lines += ["", f"![success and share against load level]({DRIFT_FIGURE})"]
+    lines += ["", "Made with:", ""] + [f"    {c}" for c in commands] + [""]
+    (out_dir / "README.md").write_text("\n".join(lines))
+    (out_dir / "drift.json").write_text(json.dumps(rows, indent=1, default=float))
+    return rows
+
+
+def drift_splits(spec) -> list[DriftSplit]:
+    """``DriftSplit``s of a mapping name -> scenario changes (the recipe's ``splits``)."""
+    return [DriftSplit(str(name), {str(k): v for k, v in dict(changes).items()}) for name, changes in spec.items()]
+
+
+__all__ = ["DriftSplit", "drift_splits", "drift_study"]
