@@ -11,6 +11,7 @@ seed: 4242                          # not the training runs' test seed (12345) n
 chunk_size: 250
 n_workers: 1
 ensemble_validation: all            # all | ranked (EnsembleDecider's validation)
+ensemble_fallback: oracle_optimum   # oracle | oracle_optimum | benchmark (EnsembleDecider's fallback)
 splits:                             # name -> the scenario settings it changes (the overlay's scenario: keys)
   loads_80_85: {load_scale: [0.8, 0.85]}
   loads_85_90: {load_scale: [0.85, 0.9]}

@@ -3,6 +3,7 @@ runs: ???                 # run folders (holding policy.pt) or Hydra multirun fo
 out: reports/${now:%Y-%m-%d_%H-%M-%S}
 ensemble: true            # add the validated ensemble of every safe agent (oracle fallback)
 ensemble_validation: all  # all: every proposal AC-validated | ranked: the best DC-estimated proposal first, the rest if it fails
+ensemble_fallback: oracle # where no proposal passes: oracle (then the benchmark) | oracle_optimum (the AC optimum between) | benchmark
 max_snapshots: null       # null: the whole test split
 dataset: null             # a make_dataset folder whose test split (with oracle / optimum labels) is used instead
 policy_dtype: float32     # float16: save (and evaluate) the policies with float16 weights (large grids)

@@ -36,6 +36,7 @@ def main(cfg: DictConfig) -> None:
         to_absolute_path(str(cfg.data_dir)),
         out,
         ensemble_validation=str(cfg.ensemble_validation),
+        ensemble_fallback=str(cfg.ensemble_fallback),
     )
     print((out / "README.md").read_text())
 

@@ -24,6 +24,7 @@ def main(cfg: DictConfig) -> None:
         out,
         ensemble=bool(cfg.ensemble),
         ensemble_validation=str(cfg.ensemble_validation),
+        ensemble_fallback=str(cfg.ensemble_fallback),
         max_snapshots=cfg.max_snapshots,
         dataset_path=to_absolute_path(str(cfg.dataset)) if cfg.dataset else None,
         policy_dtype=str(cfg.policy_dtype),

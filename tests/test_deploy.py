@@ -253,3 +253,36 @@ def test_bad_snapshots_are_refused(problem, tmp_path, test_split):
         "policies",
         "total",
     }
+
+
+def test_optimum_fallback_where_the_oracle_fails(problem, tmp_path, test_split):
+    """``fallback="oracle_optimum"``: where no agent passes and the oracle fails (here an oracle that always
+    fails), the AC optimum's re-dispatch is executed wherever it is feasible, and only then the benchmark."""
+    from types import SimpleNamespace
+
+    from gridrl.scenarios.optimum import ACOptimum
+
+    class FailingOracle:
+        def solve(self, inputs, post):
+            return SimpleNamespace(feasible=False, reason="stub oracle fails")
+
+    paths = [_save(tmp_path, problem, s) for s in (7, 8)]
+    decider = EnsembleDecider.from_runs(problem, paths, fallback="oracle_optimum", oracle=FailingOracle())
+    optimum = ACOptimum(problem)
+    sources = set()
+    for i in range(12):
+        decision = decider.decide(test_split[i])
+        sources.add(decision.source)
+        if decision.source.startswith("agent"):
+            continue
+        snap = Snapshot.from_mapping(test_split[i])
+        reference = optimum.solve(snap.inputs())
+        assert "oracle: stub oracle fails" in decision.reason
+        assert decision.source == ("optimum" if reference.feasible else "benchmark")
+        if reference.feasible:
+            check = problem.solve(snap.inputs(decision.gen_setpoint_mw[None]))
+            assert problem.solved(check, decision.gen_setpoint_mw[None])[0] and decision.feasible
+            np.testing.assert_allclose(decision.gen_setpoint_mw, reference.gen_setpoint_mw)
+    assert "optimum" in sources
+    with pytest.raises(ValueError, match="fallback must be one of"):
+        EnsembleDecider.from_runs(problem, paths, fallback="optimum")

@@ -34,6 +34,11 @@ from gridrl.scenarios.oracle import RedispatchOracle
 from gridrl.scenarios.problem import ControlProblem, complex_voltage
 from gridrl.training.checkpoint import read_checkpoint
 
+#: what decides where no agent's action passes validation, each stage tried in turn until one is feasible:
+#: ``"oracle"`` (``RedispatchOracle``, then the proportional benchmark), ``"oracle_optimum"`` (the oracle, then
+#: the AC optimum, ``gridrl.scenarios.optimum.ACOptimum``, then the benchmark) or ``"benchmark"`` alone
+FALLBACKS = ("oracle", "oracle_optimum", "benchmark")
+
 
 def _shared_projections(policies: Sequence) -> list[int | None]:
     """For each policy, the index of the first policy whose observation projection equals its own (the seeds
@@ -117,7 +122,10 @@ class EnsembleDecider:
             construction: a ``meta`` with a fingerprint (``load_policy`` sets it) must match ``problem``'s
             grid and layout, and a zeros observation of the grid's size must give a finite
             (1, n_actions) action; else ``CheckpointMismatchError`` names the agent and both layouts.
-        fallback: ``"oracle"`` (``RedispatchOracle``, then the benchmark if the oracle fails) or ``"benchmark"``.
+        fallback: one of ``FALLBACKS``: ``"oracle"`` (``RedispatchOracle``, then the benchmark if the oracle
+            fails), ``"oracle_optimum"`` (the AC optimum between them: where the oracle fails but the optimum
+            is feasible, the optimum's re-dispatch, at its solve time; it is built with the decider) or
+            ``"benchmark"``.
         objective: ``"loss_mw"`` or ``"production_cost_per_h"``: how feasible candidates are ranked.
         validation_threads: threads of the one power flow that validates the proposals (default: one
             where a power flow of the grid takes under ``THREADED_PF_MS`` (starting and joining threads
@@ -139,8 +147,8 @@ class EnsembleDecider:
         validation_threads: int | None = None,
         validation: str = "all",
     ):
-        if fallback not in ("oracle", "benchmark"):
-            raise ValueError(f"fallback must be 'oracle' or 'benchmark', got {fallback!r}")
+        if fallback not in FALLBACKS:
+            raise ValueError(f"fallback must be one of {list(FALLBACKS)}, got {fallback!r}")
         if objective not in ("loss_mw", "production_cost_per_h"):
             raise ValueError(f"objective must be 'loss_mw' or 'production_cost_per_h', got {objective!r}")
         if not policies:
@@ -152,7 +160,13 @@ class EnsembleDecider:
         self.policies = list(policies)
         self.fallback, self.objective = fallback, objective
         self.validation_threads = int(validation_threads or self._default_threads())
-        self.oracle = oracle if oracle is not None or fallback != "oracle" else RedispatchOracle(problem)
+        uses_oracle = fallback in ("oracle", "oracle_optimum")
+        self.oracle = oracle if oracle is not None or not uses_oracle else RedispatchOracle(problem)
+        self.optimum = None
+        if fallback == "oracle_optimum":  # built here (refused here for a grid it does not model), not mid-decision
+            from gridrl.scenarios.optimum import ACOptimum
+
+            self.optimum = ACOptimum(problem)
         self.n_actions = self.grid.n_plant + len(self.grid.controllable_loads)
         self._check_policies()
         self._projection_of = _shared_projections(self.policies)
@@ -380,9 +394,10 @@ class EnsembleDecider:
         return decision
 
     def _fallback(self, snap: Snapshot, post: PowerFlowResult, reason: str) -> Decision:
-        """The oracle's re-dispatch where it is feasible (``fallback="oracle"``), else the proportional
-        benchmark's, with ``reason`` extended by what failed."""
-        if self.fallback == "oracle":
+        """The oracle's re-dispatch where it is feasible (``fallback="oracle"`` or ``"oracle_optimum"``), else the
+        AC optimum's where it is feasible (``"oracle_optimum"``), else the proportional benchmark's, with
+        ``reason`` extended by what failed."""
+        if self.fallback in ("oracle", "oracle_optimum"):
             out = self.oracle.solve(snap.inputs(), post)
             if out.feasible:
                 return Decision(
@@ -397,6 +412,21 @@ class EnsembleDecider:
                     reason=reason,
                 )
             reason += f"; oracle: {out.reason}"
+        if self.optimum is not None:
+            best = self.optimum.solve(snap.inputs(), post)
+            if best.feasible:
+                return Decision(
+                    source="optimum",
+                    action=None,
+                    gen_setpoint_mw=best.gen_setpoint_mw,
+                    shed_mw=np.zeros(self.grid.n_load),
+                    feasible=True,
+                    freq_dev_hz=float(best.result.freq_dev_hz[0]),
+                    overflow_count=int(self.problem.overflow_count(best.result)[0]),
+                    loss_mw=float(best.loss_mw),
+                    reason=reason,
+                )
+            reason += f"; optimum: not feasible ({best.status})"
         setpoint = self.problem.benchmark_setpoints(snap.gen_setpoint_mw[None], post.primary_response_mw)
         res = self.problem.solve(snap.inputs(setpoint))
         ok, count = self._feasible(res, setpoint)

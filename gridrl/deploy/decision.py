@@ -73,7 +73,7 @@ class Candidate(Mapping):
 class Decision:
     """What to execute and why.
 
-    source: ``"agent <i>"`` (index into the ensemble), ``"oracle"`` or ``"benchmark"``.
+    source: ``"agent <i>"`` (index into the ensemble), ``"oracle"``, ``"optimum"`` or ``"benchmark"``.
     action: (n_actions,) the chosen agent's action in [-1, 1], None for a fallback.
     gen_setpoint_mw: (n_gen,) setpoints to dispatch; shed_mw: (n_load,) load to shed.
     feasible: the validated state converged, has no overflow, |delta f| within tolerance and every unit's

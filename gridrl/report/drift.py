@@ -20,6 +20,7 @@ import numpy as np
 
 from gridrl.errors import InputError
 from gridrl.grid import Grid
+from gridrl.report.evaluation import FALLBACK_LABELS
 from gridrl.report.paper import make_report
 from gridrl.report.tables import scenario_sentence
 from gridrl.scenarios.dataset import DatasetConfig, grid_fingerprint
@@ -76,7 +77,7 @@ def split_dataset(grid: Grid, split: DriftSplit, config: DatasetConfig, out_dir:
 
 def _shown(path: Path) -> str:
     """``path`` relative to the working folder when it lies under it (the commands a user retypes)."""
-    return os.path.relpath(path) if path.resolve().is_relative_to(Path.cwd()) else str(path)
+    return os.path.relpath(path) if Path(os.path.abspath(path)).is_relative_to(Path.cwd()) else str(path)
 
 
 def _range(values: list[float], fmt: str) -> str:
@@ -176,6 +177,7 @@ def drift_study(
     data_dir: str | Path,
     out_dir: str | Path,
     ensemble_validation: str = "all",
+    ensemble_fallback: str = "oracle",
 ) -> list[dict]:
     """Evaluate ``report_dir``'s agents (and its validated ensemble) on each split (made in ``data_dir`` where
     missing) into ``out_dir/<split>/``; write ``out_dir/README.md`` (the table, the commands) and the load-level
@@ -199,7 +201,8 @@ def drift_study(
         report_out = out_dir / split.name
         command = (
             f"python recipes/evaluate.py runs=[{_shown(report_dir)}] out={_shown(report_out)} "
-            f"dataset={_shown(dataset)} ensemble_validation={ensemble_validation} save_policies=false figures=false"
+            f"dataset={_shown(dataset)} ensemble_validation={ensemble_validation} "
+            f"ensemble_fallback={ensemble_fallback} save_policies=false figures=false"
         )
         report = make_report(
             [report_dir],
@@ -208,6 +211,7 @@ def drift_study(
             save_policies=False,
             figures=False,
             ensemble_validation=ensemble_validation,
+            ensemble_fallback=ensemble_fallback,
             command=command,
         )
         rows.append(summary_row(split.name, report))
@@ -224,8 +228,8 @@ def drift_study(
         "",
         f"The agents of [the report]({Path('..') / 'report.md'}) and its validated ensemble, unchanged, on test "
         "splits sampled away from their training distribution. Share: of the AC optimum's loss reduction against "
-        "the benchmark, on the snapshots the optimum solves; fallback: decisions the ensemble left to the oracle "
-        "or the benchmark.",
+        "the benchmark, on the snapshots the optimum solves; fallback: decisions the ensemble left to its "
+        f"fallback ({FALLBACK_LABELS[ensemble_fallback]}; the first row's is the report's own).",
         "",
         drift_markdown(rows),
         "",

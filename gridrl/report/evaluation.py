@@ -241,9 +241,15 @@ class EnsembleEvaluation:
     overflow_counts: np.ndarray
 
 
-def evaluate_ensemble(problem: ControlProblem, policies, test, ref: References, validation: str) -> EnsembleEvaluation:
-    """The ``EnsembleDecider`` of ``policies`` (oracle fallback, ``validation`` mode) deciding every test snapshot."""
-    decider = EnsembleDecider(problem, policies, fallback="oracle", validation=validation)
+#: how a report's ensemble row names its fallback (``EnsembleDecider``'s ``fallback``)
+FALLBACK_LABELS = {"oracle": "oracle", "oracle_optimum": "oracle, then AC optimum", "benchmark": "benchmark"}
+
+
+def evaluate_ensemble(
+    problem: ControlProblem, policies, test, ref: References, validation: str, fallback: str = "oracle"
+) -> EnsembleEvaluation:
+    """The ``EnsembleDecider`` of ``policies`` (``fallback``, ``validation`` mode) deciding every test snapshot."""
+    decider = EnsembleDecider(problem, policies, fallback=fallback, validation=validation)
     n = test.batch_size[0]
     solved, counts, freq_ok, loss, totals, sources = [], [], [], [], [], {}
     for i in range(n):
@@ -259,7 +265,7 @@ def evaluate_ensemble(problem: ControlProblem, policies, test, ref: References, 
     feasible_ref = ref.optimum_ok if ref.has_optimum else ref.oracle_ok
     unsafe = int(((counts > 0) & feasible_ref).sum())
     row = {
-        "label": f"validated ensemble of {len(policies)} (oracle fallback"
+        "label": f"validated ensemble of {len(policies)} ({FALLBACK_LABELS[fallback]} fallback"
         + (", ranked validation)" if validation == "ranked" else ")"),
         "total_cases": n,
         "unsolved_frequency": int((~freq_ok).sum()),

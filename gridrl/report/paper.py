@@ -16,7 +16,7 @@ from pathlib import Path
 from omegaconf import DictConfig, OmegaConf
 
 from gridrl.deploy import is_safe_agent
-from gridrl.deploy.decider import VALIDATION_MODES
+from gridrl.deploy.decider import FALLBACKS, VALIDATION_MODES
 from gridrl.deploy.environment import policy_grid
 from gridrl.errors import InputError
 from gridrl.report.evaluation import (
@@ -99,6 +99,7 @@ def make_report(
     policy_dtype: str = "float32",
     ensemble_validation: str = "all",
     figures: bool = True,
+    ensemble_fallback: str = "oracle",
 ) -> dict:
     """Evaluate every run under ``run_paths`` (``find_runs``: training runs or saved policies) on its test split
     and write the report into ``out_dir``.
@@ -111,11 +112,14 @@ def make_report(
     float16 weights (``half_weights``; for activsg2000's 9,634 x 512 projection) and evaluates those
     policies throughout; each agent row then says how its decisions differ from the float32 policy's.
     ``ensemble_validation``: the validated ensemble's ``EnsembleDecider(validation=)`` (``"all"`` or ``"ranked"``).
+    ``ensemble_fallback``: its ``EnsembleDecider(fallback=)`` (``"oracle"``, ``"oracle_optimum"``, ``"benchmark"``).
     ``figures=False``: the tables alone, without Figs. 4-7 and the training curves (a second split's report,
     whose training records are the first report's).
     """
     if policy_dtype not in ("float32", "float16"):
         raise InputError(f"policy_dtype: expected 'float32' or 'float16', got {policy_dtype!r}")
+    if ensemble_fallback not in FALLBACKS:
+        raise InputError(f"ensemble_fallback: expected one of {list(FALLBACKS)}, got {ensemble_fallback!r}")
     if ensemble_validation not in VALIDATION_MODES:
         raise InputError(f"ensemble_validation: expected one of {list(VALIDATION_MODES)}, got {ensemble_validation!r}")
     half = policy_dtype == "float16"
@@ -151,7 +155,9 @@ def make_report(
     oracle_label, oracle_counts = labelled_overflow_counts(test)
     counts[oracle_label] = oracle_counts
     if ensemble and safe:
-        validated = evaluate_ensemble(problem, [e.policy for e in safe], test, ref, ensemble_validation)
+        validated = evaluate_ensemble(
+            problem, [e.policy for e in safe], test, ref, ensemble_validation, ensemble_fallback
+        )
         counts["Validated ensemble"] = validated.overflow_counts
         baselines.append(validated.row)
 
