@@ -11,7 +11,7 @@ pytest.importorskip("casadi")
 
 from gridrl.grid import load_grid  # noqa: E402
 from gridrl.grid.matpower import BR_STATUS, PD, PG, QD, QMAX, QMIN, RATE_A, VG, VMAX, VMIN  # noqa: E402
-from gridrl.scenarios.optimum import ACOptimum, OptimumUnsupportedError  # noqa: E402
+from gridrl.scenarios.optimum import ACOptimum  # noqa: E402
 from gridrl.scenarios.oracle import RedispatchOracle  # noqa: E402
 from gridrl.scenarios.problem import ControlProblem  # noqa: E402
 from gridrl.scenarios.sampler import SnapshotSampler  # noqa: E402
@@ -115,11 +115,53 @@ def test_default_start_and_failed_start(case39):
     assert again.feasible and abs(again.loss_mw - opt[0].loss_mw) <= 1e-3
 
 
-def test_refuses_controllable_loads():
+def test_sheds_only_what_the_limits_need():
+    """With every load controllable: on ordinary snapshots the optimum sheds nothing and equals the optimum
+    without controllable loads; in an emergency (100 MW of up-reserve per unit against a 940 MW bipole block)
+    re-dispatch alone is infeasible, the optimum sheds, its state is feasible in the engine, and 1 % less
+    shed with the same setpoints is not: the shed is the least the frequency band and the limits need."""
+    from gridrl.grid.matpower import PMAX as PMAX_COL
+    from gridrl.powerflow import PowerFlowInputs
+
     grid = load_grid("ieee39")
-    problem = ControlProblem(dataclasses.replace(grid, controllable_loads=np.array([0, 1])))
-    with pytest.raises(OptimumUnsupportedError, match="controllable_loads"):
-        ACOptimum(problem)
+    every = np.arange(grid.n_load)
+    plain = ControlProblem(grid)
+    batch = _snapshots(plain, 3, seed=4)
+    sheddable = ACOptimum(ControlProblem(dataclasses.replace(grid, controllable_loads=every)))
+    reference = ACOptimum(plain)
+    for i in range(3):
+        row = _row(batch.post_inputs(), i)
+        with_shed, without = sheddable.solve(row), reference.solve(row)
+        assert with_shed.feasible and without.feasible
+        assert with_shed.shed_mw.sum() < 1e-3 and abs(with_shed.loss_mw - without.loss_mw) < 1e-3
+
+    gen = grid.case.gen.copy()
+    gen[:, PMAX_COL] = np.where(grid.gen_in_service, plain.nominal.gen_p_mw + 100.0, gen[:, PMAX_COL])
+    tight = dataclasses.replace(
+        grid,
+        case=dataclasses.replace(grid.case, gen=gen),
+        controllable_loads=every,
+        max_shed_fraction=0.3,
+        scenario=dataclasses.replace(grid.scenario, load_scale_low=1.0, load_scale_high=1.0, monopole_probability=0.0),
+    )
+    problem = ControlProblem(tight)
+    snapshot = SnapshotSampler(problem).sample(1, np.random.default_rng(1))
+    row = snapshot.post_inputs()
+    assert snapshot.lost_mw[0] == 940.0
+    no_shed = ACOptimum(ControlProblem(dataclasses.replace(tight, controllable_loads=np.array([], dtype=np.int64))))
+    assert not no_shed.solve(row).feasible
+    best = ACOptimum(problem).solve(row)
+    assert best.feasible and best.shed_mw.sum() > 100.0
+    assert np.all(best.shed_mw <= 0.3 * row.load_p_mw[0] + 1e-9) and np.all(best.shed_mw >= 0.0)
+    for scale, solved in ((1.0, True), (0.99, False)):
+        check = PowerFlowInputs(
+            load_p_mw=row.load_p_mw - scale * best.shed_mw[None],
+            load_q_mvar=row.load_q_mvar,
+            gen_p_mw=best.gen_setpoint_mw[None],
+            hvdc_p_mw=row.hvdc_p_mw,
+            branch_outage=row.branch_outage,
+        )
+        assert problem.solved(problem.solve(check), best.gen_setpoint_mw[None])[0] == solved
 
 
 # ---------------------------------------------------------------- cross-check against PYPOWER

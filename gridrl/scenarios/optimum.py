@@ -40,8 +40,12 @@ of one bus each (``per_bus``, every bundled grid) the agents can reach the optim
 with plants spanning buses, or in-service units in no plant, the optimum is a relaxation (a lower
 bound on the agents' losses): ``ACOptimum.exact_for_plants`` says which.
 
-Grids with controllable (sheddable) loads are refused: shedding has no loss-equivalent cost defined
-by the problem, so there is no single optimum to compute.
+Load shedding (grids with controllable loads): each controllable load j may shed ``sigma_j`` in
+[0, max_shed_fraction * P_load_j] of its active demand (its reactive demand stays, as in the env's eq. 18), and
+the objective becomes ``shed_weight * sum(sigma) + losses``: minimum shed first, then losses. With
+``shed_weight`` (default 1,000) far above any MW of losses a MW of shed could save (a marginal loss factor is
+well below 1), the optimum sheds only what the frequency band and the limits need, and among the re-dispatches
+with that shed the one with the least losses.
 """
 
 from __future__ import annotations
@@ -75,6 +79,7 @@ class OptimumResult:
     solve_ms: wall time of ``solve`` (NLP and engine re-solve); ipopt_ms: IPOPT's part.
     iterations: IPOPT iterations. status: IPOPT's return status string.
     result: the engine's re-solve (one row).
+    shed_mw: (n_load,) the active demand shed at each load (0 without controllable loads).
     opf_monitored_flow_mw: (n_monitored,) the NLP's monitored flows, measured as
         ``ControlProblem.monitored_flow_mw`` measures the engine's.
     """
@@ -91,6 +96,7 @@ class OptimumResult:
     result: PowerFlowResult
     ipopt_ms: float = 0.0
     opf_monitored_flow_mw: np.ndarray | None = None
+    shed_mw: np.ndarray | None = None
 
 
 class ACOptimum:
@@ -104,6 +110,8 @@ class ACOptimum:
             band: S = 0, frequency exactly recovered (a plain AC OPF, used to cross-check against PYPOWER).
         limit_margin_mw: MW kept free below each monitored limit.
         ipopt_options: extra IPOPT options (names without the ``ipopt.`` prefix).
+        shed_weight: MW of losses one MW of shed load counts as in the objective (grids with controllable
+            loads; see the module docstring).
     """
 
     def __init__(
@@ -115,6 +123,7 @@ class ACOptimum:
         freq_margin: float = 1e-4,
         limit_margin_mw: float = 1e-3,
         ipopt_options: dict | None = None,
+        shed_weight: float = 1000.0,
     ):
         try:
             import casadi as ca
@@ -126,11 +135,9 @@ class ACOptimum:
         self.freq_margin = float(freq_margin)
         self.limit_margin_mw = float(limit_margin_mw)
         g, e = problem.grid, problem.engine
-        if len(g.controllable_loads):
-            raise OptimumUnsupportedError(
-                f"{g.overlay_path or g.name}: controllable_loads.buses: the AC optimum does not model load "
-                f"shedding ({len(g.controllable_loads)} controllable load(s)); use a grid without them"
-            )
+        if not shed_weight > 0:
+            raise ValueError(f"shed_weight must be positive, got {shed_weight}")
+        self.shed_weight = float(shed_weight)
         if not g.bus_active.all():
             raise OptimumUnsupportedError(
                 f"{g.case_path}: bus type 4 (isolated) on {int((~g.bus_active).sum())} bus(es): the AC optimum "
@@ -195,6 +202,9 @@ class ACOptimum:
         vm_x = ca.SX.sym("vm", len(self._pq))
         pset = ca.SX.sym("pset", n_on)
         s = ca.SX.sym("s")
+        controllable = np.asarray(g.controllable_loads, dtype=np.int64)
+        self._controllable = controllable
+        shed = ca.SX.sym("shed", len(controllable))
         p_load = ca.SX.sym("p_load", n_load)
         q_load = ca.SX.sym("q_load", n_load)
         p_hvdc = ca.SX.sym("p_hvdc", n_hvdc)
@@ -224,7 +234,16 @@ class ACOptimum:
         gs, bs = dm(case.bus[:, GS] / base), dm(case.bus[:, BS] / base)
         p_inj = ca.mtimes(c_from, p_from) + ca.mtimes(c_to, p_to) + gs * vm**2
         q_inj = ca.mtimes(c_from, q_from) + ca.mtimes(c_to, q_to) - bs * vm**2
-        p_supply = ca.mtimes(c_gen, pset + dm(share_gen) * s) - ca.mtimes(c_load, p_load - dm(share_load) * s)
+        demand = p_load
+        if len(controllable):
+            shed_of_load = ca.DM(
+                csr_matrix(
+                    (np.ones(len(controllable)), (controllable, np.arange(len(controllable)))),
+                    shape=(n_load, len(controllable)),
+                )
+            )
+            demand = p_load - ca.mtimes(shed_of_load, shed)
+        p_supply = ca.mtimes(c_gen, pset + dm(share_gen) * s) - ca.mtimes(c_load, demand - dm(share_load) * s)
         if n_hvdc:
             p_supply = p_supply + ca.mtimes(incidence(hvdc_bus, n_hvdc), p_hvdc)
         q_balance = (q_inj + ca.mtimes(c_load, q_load))[self._pq.tolist()]
@@ -249,9 +268,10 @@ class ACOptimum:
         self._ubg = np.concatenate([np.zeros(n_bus + len(self._pq)), lim_tie, lim_tie, lim_fg])
 
         constraints = ca.vertcat(p_inj - p_supply, q_balance, *mon)
-        x = ca.vertcat(va_x, vm_x, pset, s)
+        x = ca.vertcat(va_x, vm_x, pset, s, shed)
         params = ca.vertcat(p_load, q_load, p_hvdc, status)
         loss = ca.sum1(p_from + p_to)
+        objective = loss + self.shed_weight * ca.sum1(shed) if len(controllable) else loss
         self._n_va, self._n_vm, self._n_on = len(self._va_free), len(self._pq), n_on
         opts = {
             "print_time": False,
@@ -264,11 +284,19 @@ class ACOptimum:
                 **(ipopt_options or {}),
             },
         }
-        self._solver = ca.nlpsol("ac_optimum", "ipopt", {"x": x, "p": params, "f": loss, "g": constraints}, opts)
+        self._solver = ca.nlpsol("ac_optimum", "ipopt", {"x": x, "p": params, "f": objective, "g": constraints}, opts)
         s_max = (1.0 - self.freq_margin) * problem.freq_tolerance_hz * self._beta / base
-        self._lbx = np.concatenate([np.full(self._n_va, -np.inf), np.full(self._n_vm, 0.0), self._p_min, [-s_max]])
-        self._ubx = np.concatenate([np.full(self._n_va, np.inf), np.full(self._n_vm, np.inf), self._p_max, [s_max]])
+        # x = [va, vm, pset, s, shed]; a solve sets the shed's upper bounds from the snapshot's demand
+        n_shed = len(controllable)
+        self._lbx = np.concatenate(
+            [np.full(self._n_va, -np.inf), np.full(self._n_vm, 0.0), self._p_min, [-s_max], np.zeros(n_shed)]
+        )
+        self._ubx = np.concatenate(
+            [np.full(self._n_va, np.inf), np.full(self._n_vm, np.inf), self._p_max, [s_max], np.zeros(n_shed)]
+        )
+        self._i_s = self._n_va + self._n_vm + n_on  # where s sits in x; the shed follows it
         self._monitored_fn = ca.Function("monitored", [x, params], [ca.vertcat(*mon)])
+        self._loss_fn = ca.Function("loss", [x, params], [loss])
         self._n_tie = int(tie.sum())
         self.build_s = time.perf_counter() - start
 
@@ -291,7 +319,8 @@ class ACOptimum:
         share = self._share_gen / max(self._share_gen.sum(), 1e-12)
         pset0 = np.clip(setpoint_mw[on] / b + share * (s_start - s0), self._p_min, self._p_max)
         va = np.deg2rad(start.bus_va_deg[0])
-        return np.concatenate([va[self._va_free], start.bus_vm_pu[0][self._pq], pset0, [s0]])
+        shed0 = np.zeros(len(self._controllable))
+        return np.concatenate([va[self._va_free], start.bus_vm_pu[0][self._pq], pset0, [s0], shed0])
 
     # ------------------------------------------------------------------ solve
     def solve(
@@ -320,8 +349,13 @@ class ACOptimum:
         setpoint0 = inputs.gen_p_mw[0] if start_setpoint_mw is None else np.asarray(start_setpoint_mw, np.float64)
         x0 = self._start_point(inputs, start, setpoint0)
         params = self._params(inputs)
+        ubx = self._ubx
+        if len(self._controllable):
+            ubx = ubx.copy()
+            sheddable = p.grid.max_shed_fraction * np.clip(inputs.load_p_mw[0, self._controllable], 0.0, None)
+            ubx[self._i_s + 1 :] = sheddable / self._base
         t1 = time.perf_counter()
-        sol = self._solver(x0=x0, p=params, lbx=self._lbx, ubx=self._ubx, lbg=self._lbg, ubg=self._ubg)
+        sol = self._solver(x0=x0, p=params, lbx=self._lbx, ubx=ubx, lbg=self._lbg, ubg=self._ubg)
         ipopt_ms = 1e3 * (time.perf_counter() - t1)
         stats = self._solver.stats()
         xs = np.asarray(sol["x"]).ravel()
@@ -329,8 +363,10 @@ class ACOptimum:
         pset = np.clip(xs[i0 : i0 + self._n_on], self._p_min, self._p_max) * self._base
         setpoint = inputs.gen_p_mw[0].astype(np.float64).copy()
         setpoint[self._gen_on] = pset
+        shed_mw = np.zeros(p.grid.n_load)
+        shed_mw[self._controllable] = np.clip(xs[self._i_s + 1 :], 0.0, ubx[self._i_s + 1 :]) * self._base
         check = PowerFlowInputs(
-            load_p_mw=inputs.load_p_mw,
+            load_p_mw=inputs.load_p_mw - shed_mw[None],
             load_q_mvar=inputs.load_q_mvar,
             gen_p_mw=setpoint[None],
             hvdc_p_mw=inputs.hvdc_p_mw,
@@ -348,20 +384,21 @@ class ACOptimum:
             feasible=feasible,
             gen_setpoint_mw=setpoint,
             loss_mw=float(result.loss_mw[0]) if result.converged[0] else float("nan"),
-            opf_loss_mw=float(sol["f"]) * self._base,
-            imbalance_mw=float(xs[-1]) * self._base,
+            opf_loss_mw=float(self._loss_fn(xs, params)) * self._base,
+            imbalance_mw=float(xs[self._i_s]) * self._base,
             solve_ms=1e3 * (time.perf_counter() - t0),
             iterations=int(stats["iter_count"]),
             status=str(stats["return_status"]),
             result=result,
             ipopt_ms=ipopt_ms,
             opf_monitored_flow_mw=monitored,
+            shed_mw=shed_mw,
         )
 
     def solve_batch(self, inputs: PowerFlowInputs, results: PowerFlowResult) -> dict[str, np.ndarray]:
         """The optimum of every row of ``inputs``, each warm-started from its row of ``results`` (the
         solved post-disturbance states). Returns arrays with leading dimension B: feasible, converged,
-        loss_mw, opf_loss_mw, gen_setpoint_mw (B, n_gen), imbalance_mw, solve_ms, iterations."""
+        loss_mw, opf_loss_mw, gen_setpoint_mw (B, n_gen), imbalance_mw, solve_ms, iterations, shed_mw (B, n_load)."""
         rows = [
             self.solve(inputs.rows(slice(i, i + 1)), results.rows(slice(i, i + 1))) for i in range(inputs.batch_size)
         ]
@@ -375,4 +412,5 @@ class ACOptimum:
             "imbalance_mw": np.array([r.imbalance_mw for r in rows], dtype=np.float64),
             "solve_ms": np.array([r.solve_ms for r in rows], dtype=np.float64),
             "iterations": np.array([r.iterations for r in rows], dtype=np.int64),
+            "shed_mw": np.stack([r.shed_mw for r in rows]) if rows else np.zeros((0, self.problem.grid.n_load)),
         }
