@@ -237,6 +237,43 @@ BAD_INPUTS = [
         GridConfigError,
         r"scenario\.load_scale: expected \[low, high\] with low <= high",
     ),
+    # out_of_service: what the overlay takes out of service in the case
+    (
+        "out-of-service branch unknown",
+        overlay(_set("out_of_service", {"branches": [[2, 99]]})),
+        GridConfigError,
+        r"out_of_service\.branches\[0\]: unknown branch 2-99",
+    ),
+    (
+        "out-of-service branch islands the network",
+        overlay(_set("out_of_service", {"branches": [[2, 3], [2, 30]]})),
+        GridConfigError,
+        r"out_of_service\.branches: their outage islands the network \(bus \[30\] cut off\)",
+    ),
+    (
+        "out-of-service branch listed twice",
+        overlay(_set("out_of_service", {"branches": [[2, 3], [3, 2]]})),
+        GridConfigError,
+        r"out_of_service\.branches\[1\]: branch 2-3 \(row 3 of mpc\.branch\) is listed twice",
+    ),
+    (
+        "out-of-service generator row beyond the case",
+        overlay(_set("out_of_service", {"gens": [11]})),
+        GridConfigError,
+        r"out_of_service\.gens\[0\]: generator row 11, but case39\.m has 10",
+    ),
+    (
+        "out-of-service generator row 0",
+        overlay(_set("out_of_service", {"gens": [0]})),
+        GridConfigError,
+        r"out_of_service\.gens\[0\]: expected an integer >= 1, got 0",
+    ),
+    (
+        "out-of-service unknown key",
+        overlay(_set("out_of_service", {"lines": [[2, 3]]})),
+        GridConfigError,
+        r"out_of_service: unknown key",
+    ),
     # 3. NaN / Inf in the case's numeric blocks
     ("NaN in bus VM", case(_cell("bus", 4, VM, np.nan)), CaseFormatError, r"mpc\.bus row 5, column 8 \(VM\) is nan"),
     (
@@ -465,3 +502,23 @@ def test_outage_candidates_follow_the_grid(tmp_path):
     default = set(g.outage_candidate_rows().tolist())
     assert default and not default & set(g.monitored_branches.tolist())
     assert 4 not in default and g.islanding_branches[4]  # branch 2-30, generator 30's only link
+
+
+def test_out_of_service_changes_the_grid_not_its_layout():
+    """A branch the overlay takes out is out in the grid's case (another fingerprint, the same observation and
+    action layout), never an outage candidate, and the grid's power flow solves without it."""
+    from gridrl.envs import observation_size
+    from gridrl.scenarios.dataset import grid_fingerprint
+    from gridrl.scenarios.problem import ControlProblem
+
+    base = load_grid("ieee39")
+    data = copy.deepcopy(IEEE39)
+    data["out_of_service"] = {"branches": [[2, 3]]}
+    changed = build_grid(data)
+    assert changed.case.branch[2, BR_STATUS] == 0 and base.case.branch[2, BR_STATUS] == 1
+    assert 2 not in changed.outage_candidate_rows().tolist() and 2 in base.outage_candidate_rows().tolist()
+    assert (observation_size(changed), changed.n_plant) == (observation_size(base), base.n_plant)
+    problem = ControlProblem(changed)
+    assert grid_fingerprint(problem) != grid_fingerprint(ControlProblem(base))
+    nominal = problem.nominal.result
+    assert nominal.converged[0] and nominal.branch_p_from_mw[0, 2] == 0.0

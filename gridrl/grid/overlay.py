@@ -125,7 +125,8 @@ def build_grid(data: Mapping[str, Any], overlay_path: Path | None = None, *, req
 
     ``overlay_path`` is the file ``data`` came from (named in messages; a relative ``case`` is looked
     up in its folder). Every value is checked before the case is read, the case before anything is
-    built; errors are one-line ``GridConfigError`` / ``CaseFormatError`` naming the file and key.
+    built; errors are one-line ``GridConfigError`` / ``CaseFormatError`` naming the file and key. The
+    overlay's ``out_of_service`` branches and units are taken out of service in the case first.
     ``require_hvdc=False`` accepts a grid without HVDC infeed (power-flow work only).
     """
     return _build_grid(data, overlay_path, require_hvdc=require_hvdc, case_file_given=False)
@@ -148,6 +149,7 @@ def _build_grid(
     case_path = _resolve_case(where, data.get("case"), overlay_path)
     case = read_matpower(case_path)  # checks the numbers, bus numbers and types, the single reference bus
     buses = BusIndex.of(where, case_path, case)
+    case = build.with_outages(where, spec, case, BranchIndex.of(buses, case))
     bus_area = build.bus_areas(spec.areas, case, buses)
     areas = np.unique(bus_area)
     branches = BranchIndex.of(buses, case)

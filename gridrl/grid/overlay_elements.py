@@ -12,7 +12,19 @@ from pathlib import Path
 
 import numpy as np
 
-from gridrl.grid.matpower import BUS_AREA, GEN_BUS, GEN_STATUS, PD, PG, PMAX, PMIN, QD, RATE_A, MatpowerCase
+from gridrl.grid.matpower import (
+    BR_STATUS,
+    BUS_AREA,
+    GEN_BUS,
+    GEN_STATUS,
+    PD,
+    PG,
+    PMAX,
+    PMIN,
+    QD,
+    RATE_A,
+    MatpowerCase,
+)
 from gridrl.grid.model import HvdcInfeed, LimitRule, MonitoredElement, ScenarioConfig, islanding_branch_mask
 from gridrl.grid.overlay_case import BranchIndex, BusIndex
 from gridrl.grid.overlay_spec import HvdcSpec, OverlaySpec, ScenarioSpec
@@ -165,6 +177,42 @@ def gen_droop_pu(where: str, droop_pu: float | list[float], n_gen: int, case_pat
             f"({n_gen} in {case_path.name}), got a list of {len(droop_pu)}"
         )
     return np.asarray(droop_pu, dtype=float)
+
+
+def with_outages(where: str, spec: OverlaySpec, case: MatpowerCase, branches: BranchIndex) -> MatpowerCase:
+    """The case with the overlay's ``out_of_service`` branches and generator rows at status 0 (a permanent change
+    of the grid, unlike a snapshot's outage; the file stays as it is): each must be in service in the case, listed
+    once, and the branches' outage together must leave the network in one island."""
+    if not spec.out_branches and not spec.out_gens:
+        return case
+    branch, gen = case.branch.copy(), case.gen.copy()
+    rows: list[int] = []
+    for j, item in enumerate(spec.out_branches):
+        key = f"out_of_service.branches[{j}]"
+        row, _ = branches.find(key, item)
+        if row in rows:
+            raise GridConfigError(f"{where}: {key}: {branches.label(row)} is listed twice")
+        if not branches.in_service[row]:
+            raise GridConfigError(f"{where}: {key}: {branches.label(row)} is out of service in the case already")
+        rows.append(row)
+    on = branches.in_service.copy()
+    on[rows] = False
+    cut = branches.off_main_island(on)
+    if len(cut):
+        raise GridConfigError(
+            f"{where}: out_of_service.branches: their outage islands the network (bus "
+            f"{branches.buses.numbers[cut[:10]].tolist()} cut off)"
+        )
+    branch[rows, BR_STATUS] = 0.0
+    for j, number in enumerate(spec.out_gens):
+        key = f"out_of_service.gens[{j}]"
+        if number > len(gen):
+            raise GridConfigError(f"{where}: {key}: generator row {number}, but {case.path.name} has {len(gen)}")
+        if gen[number - 1, GEN_STATUS] <= 0:
+            raise GridConfigError(f"{where}: {key}: generator row {number} is out of service in the case already")
+        gen[number - 1, GEN_STATUS] = 0.0
+        gen[number - 1, PG] = 0.0  # the nominal dispatch covers what it produced
+    return dataclasses.replace(case, branch=branch, gen=gen)
 
 
 def with_dispatch(where: str, gen_p_mw: list[float] | None, case: MatpowerCase, gen_on: np.ndarray) -> MatpowerCase:

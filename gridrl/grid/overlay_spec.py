@@ -6,7 +6,7 @@ References into the case (bus numbers, branches, generator rows) are kept as wri
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 from gridrl.grid.model import LimitRule
@@ -27,6 +27,7 @@ TOP_KEYS = {
     "plants",
     "controllable_loads",
     "scenario",
+    "out_of_service",
     "description",
     "source",
 }
@@ -38,6 +39,7 @@ _LIMIT_KEYS = {"rule", "margin_mw", "scale"}
 _CONTROLLABLE_KEYS = {"buses", "max_shed_fraction"}
 _SCENARIO_KEYS = {"load_scale", "monopole_probability", "line_outage_probability", "outage_candidates", "hvdc_scale"}
 _MONITORED_KEYS = {"ties", "flowgates"}
+_OUT_OF_SERVICE_KEYS = {"branches", "gens"}
 _FLOWGATE_KEYS = {"name", "into_area", "branches"}
 
 
@@ -73,7 +75,8 @@ class OverlaySpec:
     ``ties``: ``"all"``, ``"none"`` / None or a list of branches; ``flowgates``: mappings with a ``name`` and
     ``into_area`` or ``branches``. ``areas``: ``"case"`` / None or a mapping area -> bus list; ``plants``:
     ``"per_bus"`` / None or a mapping name -> generator rows (1-based). ``controllable_buses``: ``"all"``,
-    ``"none"`` / None or a bus list.
+    ``"none"`` / None or a bus list. ``out_branches`` / ``out_gens``: branches (as written) and generator rows
+    (1-based) taken out of service in the case before anything is built on it (``out_of_service:``).
     """
 
     frequency_hz: float
@@ -90,6 +93,8 @@ class OverlaySpec:
     flowgates: list[dict]
     areas: Any
     plants: Any
+    out_branches: list = field(default_factory=list)
+    out_gens: list = field(default_factory=list)
 
 
 def read_overlay(where: str, data: Mapping[str, Any]) -> OverlaySpec:
@@ -127,7 +132,14 @@ def read_overlay(where: str, data: Mapping[str, Any]) -> OverlaySpec:
         raise GridConfigError(
             f"{where}: plants must be 'per_bus' or a mapping name -> generator rows (1-based), got {short_repr(plants)}"
         )
+    out = as_mapping(where, "out_of_service", data.get("out_of_service"), _OUT_OF_SERVICE_KEYS)
+    out_gens = [
+        as_number(where, f"out_of_service.gens[{k}]", v, integer=True, low=1)
+        for k, v in enumerate(as_list(where, "out_of_service.gens", out.get("gens")))
+    ]
     return OverlaySpec(
+        out_branches=as_list(where, "out_of_service.branches", out.get("branches")),
+        out_gens=out_gens,
         frequency_hz=frequency_hz,
         droop_pu=droop_pu,
         gen_p_mw=gen_p_mw,
