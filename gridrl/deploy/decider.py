@@ -393,6 +393,20 @@ class EnsembleDecider:
         decision.timings_ms = timings
         return decision
 
+    def _feasible_fallback(self, source: str, out, reason: str) -> Decision:
+        """The decision of a feasible oracle or optimum result ``out`` (its setpoints, shed and solved state)."""
+        return Decision(
+            source=source,
+            action=None,
+            gen_setpoint_mw=out.gen_setpoint_mw,
+            shed_mw=out.shed_mw,
+            feasible=True,
+            freq_dev_hz=float(out.result.freq_dev_hz[0]),
+            overflow_count=int(self.problem.overflow_count(out.result)[0]),
+            loss_mw=float(out.loss_mw),
+            reason=reason,
+        )
+
     def _fallback(self, snap: Snapshot, post: PowerFlowResult, reason: str) -> Decision:
         """The oracle's re-dispatch where it is feasible (``fallback="oracle"`` or ``"oracle_optimum"``), else the
         AC optimum's where it is feasible (``"oracle_optimum"``), else the proportional benchmark's, with
@@ -400,32 +414,12 @@ class EnsembleDecider:
         if self.fallback in ("oracle", "oracle_optimum"):
             out = self.oracle.solve(snap.inputs(), post)
             if out.feasible:
-                return Decision(
-                    source="oracle",
-                    action=None,
-                    gen_setpoint_mw=out.gen_setpoint_mw,
-                    shed_mw=out.shed_mw,
-                    feasible=True,
-                    freq_dev_hz=float(out.result.freq_dev_hz[0]),
-                    overflow_count=int(self.problem.overflow_count(out.result)[0]),
-                    loss_mw=float(out.loss_mw),
-                    reason=reason,
-                )
+                return self._feasible_fallback("oracle", out, reason)
             reason += f"; oracle: {out.reason}"
         if self.optimum is not None:
             best = self.optimum.solve(snap.inputs(), post)
             if best.feasible:
-                return Decision(
-                    source="optimum",
-                    action=None,
-                    gen_setpoint_mw=best.gen_setpoint_mw,
-                    shed_mw=np.zeros(self.grid.n_load),
-                    feasible=True,
-                    freq_dev_hz=float(best.result.freq_dev_hz[0]),
-                    overflow_count=int(self.problem.overflow_count(best.result)[0]),
-                    loss_mw=float(best.loss_mw),
-                    reason=reason,
-                )
+                return self._feasible_fallback("optimum", best, reason)
             reason += f"; optimum: not feasible ({best.status})"
         setpoint = self.problem.benchmark_setpoints(snap.gen_setpoint_mw[None], post.primary_response_mw)
         res = self.problem.solve(snap.inputs(setpoint))
