@@ -206,3 +206,40 @@ def test_grid_presets_pay_every_safe_decision_more_than_an_overflow(name):
         cfg.env.reward.e1, cfg.env.reward.e2 = 1.0, 100.0
         with pytest.raises(ConfigError, match=rf"env.reward.e1=1.0: on {name} a safe decision would earn"):
             check_reward_offset(cfg, problem)
+
+
+def test_shedding_costs_its_weight_in_either_branch(grid):
+    """On a grid with controllable loads the env reports the demand shed (``shed_mw``) and the reward charges
+    ``shed_weight`` MW of losses per MW shed in both branches of eq. 22; without shedding the reward is eq. 22's.
+    The reward offset check counts the most that can be shed."""
+    import dataclasses
+
+    from hydra import compose, initialize_config_dir
+
+    from gridrl.envs.transforms import FrequencyControlReward, max_shed_mw
+    from gridrl.scenarios.problem import ControlProblem
+    from gridrl.training.config import ConfigError, check_reward_offset
+    from tests.conftest import CONF
+
+    sheddable = dataclasses.replace(grid, controllable_loads=np.arange(5))
+    problem = ControlProblem(sheddable)
+    env = FrequencyControlEnv(sheddable, batch_size=(16,), seed=4, problem=problem)
+    td = env.reset()
+    assert (td["shed_mw"] == 0).all()
+    action = torch.zeros(16, env.n_actions)
+    action[:8, grid.n_plant :] = 1.0  # the first eight shed their most at the five loads
+    td["action"] = action
+    out = env.step(td)["next"]
+    shed = out["shed_mw"][:, 0].double()
+    expected = (0.1 * np.clip(env._load_p[:8, :5], 0.0, None)).sum(axis=1)
+    np.testing.assert_allclose(shed[:8].numpy(), expected, rtol=1e-6)
+    assert (shed[8:] == 0).all()
+    weighted, free = FrequencyControlReward(shed_weight=10.0), FrequencyControlReward(shed_weight=0.0)
+    difference = (free.compute(out).double() - weighted.compute(out).double())[:, 0]
+    np.testing.assert_allclose(difference.numpy(), (10.0 * shed / 100.0).numpy(), rtol=1e-5, atol=1e-6)
+    assert max_shed_mw(problem) == pytest.approx(0.1 * 1.1 * np.clip(problem.nominal.load_p_mw[:5], 0, None).sum())
+    with initialize_config_dir(config_dir=CONF, version_base=None):
+        cfg = compose("train", overrides=["env.reward.e1=2.0"])
+    check_reward_offset(cfg, ControlProblem(grid))  # no controllable loads: E1 = 2 pays a safe decision enough
+    with pytest.raises(ConfigError, match=r"\+ 10 x \d+ MW sheddable\)/100.0 <= 0"):
+        check_reward_offset(cfg, problem)

@@ -11,3 +11,4 @@ reward:                   # eq. 19-22
   c_sys: loss_mw          # loss_mw | production_cost_per_h
   variant: strict         # strict (positive branch needs frequency too) | paper (eq. 22 as printed)
   diverged_reward: -10.0
+  shed_weight: 10.0       # MW of C_sys per MW of load shed, in both branches (grids with controllable loads)

@@ -47,7 +47,14 @@ PHYSICAL_VECTOR_KEYS = {  # key -> size attribute (units in the key name)
     "monitored_loading_frac": "n_monitored",
     "overflow_mw": "n_monitored",
 }
-PHYSICAL_SCALAR_KEYS = ("imbalance_mw", "freq_dev_hz", "loss_mw", "production_cost_per_h", "benchmark_loss_mw")
+PHYSICAL_SCALAR_KEYS = (
+    "imbalance_mw",
+    "freq_dev_hz",
+    "loss_mw",
+    "production_cost_per_h",
+    "benchmark_loss_mw",
+    "shed_mw",  # the demand shed so far, summed over the controllable loads (0 on grids without them)
+)
 FLAG_KEYS = ("converged", "solved")
 
 
@@ -294,6 +301,7 @@ class FrequencyControlEnv(EnvBase):
             loss_mw=res.loss_mw[:, None],
             production_cost_per_h=production_cost_per_h(g, res.gen_p_mw)[:, None],
             benchmark_loss_mw=self._benchmark_loss[rows][:, None],
+            shed_mw=self._shed[rows].sum(axis=1)[:, None],
             converged=converged[:, None],
             solved=solved[:, None],
             overflow_count=count[:, None],

@@ -39,6 +39,7 @@ INFO_KEYS = (
     "freq_dev_hz",
     "imbalance_mw",
     "loss_mw",
+    "shed_mw",
     "overflow_count",
     "monitored_loading_frac",
     "bus_vm_pu",
@@ -93,9 +94,9 @@ class RowOutputs:
         self.overflow = slice(self.vector_block.stop, self.vector_block.stop + n_mon)
         self.production_cost = reward.c_sys == "production_cost_per_h"
         # the observation's primary response and frequency, and the info scalars (frequency, imbalance, losses,
-        # production cost), written into the block as (1, k) pieces
+        # shed, production cost), written into the block as (1, k) pieces
         self.obs_scalars = np.zeros((1, 2))
-        self.info_scalars = np.zeros((1, 4 if self.production_cost else 3))
+        self.info_scalars = np.zeros((1, 5 if self.production_cost else 4))
         self.block = np.zeros(self.overflow.stop + self.info_scalars.shape[1])
         self.divisor = np.ones_like(self.block)
         self.divisor[n_bus : n_bus + 2 * n_br + 2 * n_gen + 1] = g.base_mva
@@ -108,7 +109,7 @@ class RowOutputs:
         self.squared = np.zeros((1, n_mon))
         self.squared_t = torch.from_numpy(self.squared)  # shares memory: torch's reduction of the squared overflow
 
-    def emit(self, res: RowResult, setpoint_mw: np.ndarray) -> Emitted:
+    def emit(self, res: RowResult, setpoint_mw: np.ndarray, shed_mw: np.ndarray) -> Emitted:
         flow = self.problem.monitored_flow_mw(res)
         excess = flow - self.limit_mw
         count = int(np.count_nonzero(excess > 0.0))  # flow > limit
@@ -122,8 +123,9 @@ class RowOutputs:
         obs_scalars, info_scalars = self.obs_scalars, self.info_scalars
         obs_scalars[0, 0], obs_scalars[0, 1] = primary, freq
         info_scalars[0, 0], info_scalars[0, 1], info_scalars[0, 2] = freq, primary, res.loss_mw
+        info_scalars[0, 3] = shed_mw.sum(axis=1)[0]  # as the TorchRL env sums its rows
         if self.production_cost:
-            info_scalars[0, 3] = production_cost_per_h(self.grid, res.gen_p_mw)[0]
+            info_scalars[0, 4] = production_cost_per_h(self.grid, res.gen_p_mw)[0]
         block = self.block
         vm, p_from, gen_p, gen_q = res.bus_vm_pu, res.branch_p_from_mw, res.gen_p_mw, res.gen_q_mvar
         np.concatenate(
@@ -152,7 +154,7 @@ class RowOutputs:
         np.divide(block, self.divisor, out=block)
         block32 = block.astype(np.float32)
         vectors = block32[self.vector_block].astype(np.float64)
-        freq32, imbalance32, loss32, *c_sys32 = block32[self.overflow.stop :].tolist()
+        freq32, imbalance32, loss32, shed32, *c_sys32 = block32[self.overflow.stop :].tolist()
         info = {
             "cost": 0.0,
             "solved": solved,
@@ -160,6 +162,7 @@ class RowOutputs:
             "freq_dev_hz": freq32,
             "imbalance_mw": imbalance32,
             "loss_mw": loss32,
+            "shed_mw": shed32,
             "overflow_count": count,
         }
         for key, cols in self.vectors:
@@ -186,7 +189,11 @@ class RowOutputs:
             np.multiply(squared, squared, out=squared)
             d_overflow = float(self.squared_t.sum(-1, keepdim=True))
         ok = d_overflow == 0 and (r.variant != "strict" or abs(info["freq_dev_hz"]) <= r.freq_tolerance_hz)
-        value = r.e1 - out.c_sys / r.e2 if ok else -d_overflow / r.e3 - abs(info["imbalance_mw"]) / r.e4
+        shed = info["shed_mw"]
+        if ok:
+            value = r.e1 - (out.c_sys + r.shed_weight * shed) / r.e2
+        else:
+            value = -d_overflow / r.e3 - abs(info["imbalance_mw"]) / r.e4 - r.shed_weight * shed / r.e2
         return float(np.float32(value))
 
     def cost(self, out: Emitted) -> float:
@@ -273,7 +280,7 @@ class SingleSnapshotEnv:
             if res is None:
                 res = self.solver.solve(row.inputs(), self.solver.engine.v_init)
         row.imbalance_mw = res.primary_response_mw
-        out = self.outputs.emit(res, row.setpoint_mw)
+        out = self.outputs.emit(res, row.setpoint_mw, row.shed_mw)
         return out.observation, out.info
 
     def action(self, action) -> np.ndarray:
@@ -292,7 +299,7 @@ class SingleSnapshotEnv:
         res = self.solver.solve(row.inputs(), self.solver.engine.v_init)
         row.imbalance_mw = res.primary_response_mw
         outputs = self.outputs
-        out = outputs.emit(res, row.setpoint_mw)
+        out = outputs.emit(res, row.setpoint_mw, row.shed_mw)
         out.info["cost"] = outputs.cost(out)
         # the decision horizon is terminal, as in FrequencyControlEnv._step
         terminated = out.solved or not out.converged or row.steps >= self.max_steps

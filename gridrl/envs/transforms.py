@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 from tensordict import TensorDictBase
 from torchrl.data import Composite, Unbounded
@@ -24,15 +25,29 @@ def nominal_c_sys(problem, c_sys: str = "loss_mw") -> float:
     return float(production_cost_per_h(problem.grid, problem.nominal.gen_p_mw[None])[0])
 
 
-def safe_reward_floor(problem, e1: float = 1.0, e2: float = 100.0, c_sys: str = "loss_mw") -> float:
-    """E1 - C_SYS_MARGIN * C_sys(nominal) / E2: the least eq. 22 pays a safe decision on this grid.
+def max_shed_mw(problem) -> float:
+    """The most demand eq. 18 can shed on ``problem``'s grid: every controllable load's sheddable share of its
+    demand at the scenario's highest load scale."""
+    g = problem.grid
+    if not len(g.controllable_loads):
+        return 0.0
+    demand = np.clip(problem.nominal.load_p_mw[g.controllable_loads], 0.0, None) * g.scenario.load_scale_high
+    return float(g.max_shed_fraction * demand.sum())
+
+
+def safe_reward_floor(
+    problem, e1: float = 1.0, e2: float = 100.0, c_sys: str = "loss_mw", shed_weight: float = 10.0
+) -> float:
+    """E1 - (C_SYS_MARGIN * C_sys(nominal) + shed_weight * max_shed_mw) / E2: the least eq. 22 pays a safe
+    decision on this grid, however much it sheds (the shedding term: grids with controllable loads).
 
     An unsafe decision gets at most 0 (-D_overflow/E3 - D_p/E4), so this must be positive: the paper's
     E1 is "a positive offset coefficient which makes the reward positive when the conditions are met".
     With E1 too small for a grid's losses (E1 = 1, E2 = 100 on ieee118's 145 MW), a small overflow
     earns more than any safe decision and plain SAC learns to overflow.
     """
-    return float(e1) - C_SYS_MARGIN * nominal_c_sys(problem, c_sys) / float(e2)
+    worst = C_SYS_MARGIN * nominal_c_sys(problem, c_sys) + float(shed_weight) * max_shed_mw(problem)
+    return float(e1) - worst / float(e2)
 
 
 class _StepSignal(Transform):
@@ -58,6 +73,12 @@ class FrequencyControlReward(_StepSignal):
     D_p (eq. 21) = |imbalance still taken up by primary response| (MW): what the re-dispatch and
     load shedding left uncovered of the lost power, losses included.
 
+    Load shed (``shed_mw``, the demand eq. 18 shed) costs ``shed_weight`` units of C_sys per MW in either branch:
+    beyond the paper, which asks to avoid shedding "unless necessary" without a cost; 10 MW of losses per MW
+    shed ranks any shed MW above the losses it could save (a marginal loss factor is well below 1), and being in
+    both branches it never makes an unsafe decision pay more than a safe one with the same shed. 0 on grids
+    without controllable loads, where the reward is eq. 22's.
+
     variant "paper": R = E1 - C_sys / E2 if D_overflow == 0 else -D_overflow / E3 - D_p / E4.
     variant "strict" (default): the positive branch also needs |delta f| <= the tolerance; otherwise
     R = -D_overflow / E3 - D_p / E4. As printed, eq. 22 pays the full positive reward to an action
@@ -76,14 +97,16 @@ class FrequencyControlReward(_StepSignal):
         variant: str = "strict",
         freq_tolerance_hz: float = 0.02,
         diverged_reward: float = -10.0,
+        shed_weight: float = 10.0,
     ):
         if variant not in REWARD_VARIANTS:
             raise ValueError(f"reward variant must be one of {REWARD_VARIANTS}, got {variant!r}")
         if c_sys not in C_SYS_KEYS:
             raise ValueError(f"c_sys must be 'loss_mw' or 'production_cost_per_h', got {c_sys!r}")
         super().__init__(
-            in_keys=[c_sys, "overflow_mw", "imbalance_mw", "freq_dev_hz", "converged"], out_keys=["reward"]
+            in_keys=[c_sys, "overflow_mw", "imbalance_mw", "freq_dev_hz", "converged", "shed_mw"], out_keys=["reward"]
         )
+        self.shed_weight = float(shed_weight)
         self.e1, self.e2, self.e3, self.e4 = e1, e2, e3, e4
         self.c_sys, self.variant = c_sys, variant
         self.freq_tolerance_hz = freq_tolerance_hz
@@ -96,7 +119,12 @@ class FrequencyControlReward(_StepSignal):
         ok = d_overflow == 0
         if self.variant == "strict":
             ok = ok & (td.get("freq_dev_hz").double().abs() <= self.freq_tolerance_hz)
-        reward = torch.where(ok, self.e1 - c_sys / self.e2, -d_overflow / self.e3 - d_p / self.e4)
+        shed = td.get("shed_mw").double()
+        reward = torch.where(
+            ok,
+            self.e1 - (c_sys + self.shed_weight * shed) / self.e2,
+            -d_overflow / self.e3 - d_p / self.e4 - self.shed_weight * shed / self.e2,
+        )
         reward = torch.where(td.get("converged"), reward, torch.full_like(reward, self.diverged_reward))
         return reward.float()
 

@@ -10,7 +10,14 @@ from omegaconf import DictConfig, OmegaConf, open_dict
 
 from gridrl.envs.action_modes import ACTION_MODES
 from gridrl.envs.features import CRITIC_FEATURES, GREEDY_OBJECTIVES
-from gridrl.envs.transforms import C_SYS_KEYS, C_SYS_MARGIN, REWARD_VARIANTS, nominal_c_sys, safe_reward_floor
+from gridrl.envs.transforms import (
+    C_SYS_KEYS,
+    C_SYS_MARGIN,
+    REWARD_VARIANTS,
+    max_shed_mw,
+    nominal_c_sys,
+    safe_reward_floor,
+)
 from gridrl.errors import InputError
 from gridrl.grid import Grid, build_grid
 from gridrl.grid.overlay import bundled_overlay
@@ -173,6 +180,7 @@ def validate_config(cfg: DictConfig) -> None:
     check_number(cfg, "algo.lagrange_max", low=0, open_low=True, optional=True)
     check_integer(cfg, "algo.episode_cost_window", low=1)
     check_number(cfg, "env.reward.diverged_reward")
+    check_number(cfg, "env.reward.shed_weight", low=0, optional=True)
     check_number(cfg, "time_budget_s", low=0)
     if cfg.algo.target_entropy != "auto":
         check_number(cfg, "algo.target_entropy")
@@ -229,14 +237,17 @@ def init_policy_path(cfg: DictConfig) -> Path | None:
 def check_reward_offset(cfg: DictConfig, problem) -> None:
     """Eq. 22's safe branch stays above its unsafe one on ``problem``'s grid (``safe_reward_floor``)."""
     reward = cfg.env.reward
-    floor = safe_reward_floor(problem, float(reward.e1), float(reward.e2), str(reward.c_sys))
+    shed_weight = float(reward.get("shed_weight", 10.0))
+    floor = safe_reward_floor(problem, float(reward.e1), float(reward.e2), str(reward.c_sys), shed_weight)
     if floor <= 0:
         c_nominal = nominal_c_sys(problem, str(reward.c_sys))
-        need = C_SYS_MARGIN * c_nominal / float(reward.e2)
+        shed = max_shed_mw(problem)
+        need = float(reward.e1) - floor
+        shedding = f" + {shed_weight:g} x {shed:.0f} MW sheddable" if shed else ""
         raise ConfigError(
             f"config env.reward.e1={reward.e1}: on {problem.grid.name} a safe decision would earn "
-            f"E1 - C_sys/E2 <= {reward.e1} - {C_SYS_MARGIN} x {c_nominal:.0f}/{reward.e2} <= 0, no more than an "
-            f"overflow (eq. 22), so agents would learn to overflow; set env.reward.e1 > {need:.2f} "
+            f"E1 - C_sys/E2 <= {reward.e1} - ({C_SYS_MARGIN} x {c_nominal:.0f}{shedding})/{reward.e2} <= 0, no more "
+            f"than an overflow (eq. 22), so agents would learn to overflow; set env.reward.e1 > {need:.2f} "
             "(or a larger env.reward.e2)"
         )
 
