@@ -166,3 +166,35 @@ def test_result_does_not_depend_on_solve_history(problems):
         a, b = warm.solve(*row(5)), make(problem).solve(*row(5))
         assert np.array_equal(a.gen_setpoint_mw, b.gen_setpoint_mw) and a.loss_mw == b.loss_mw
         assert a.iterations == b.iterations
+
+
+def test_emergency_is_solved_by_shedding_and_nothing_else_sheds():
+    """ieee39 at 115-120 % load, bipole blocks, the receiving area's loads controllable (10 %): re-dispatch
+    alone is not enough (the AC optimum without shedding is infeasible), the oracle solves by shedding no less
+    than the optimum's minimum; at nominal-range loads it sheds nothing."""
+    import dataclasses
+
+    from gridrl.scenarios.optimum import ACOptimum
+
+    grid = load_grid("ieee39")
+    receiving = np.flatnonzero(grid.bus_area[grid.load_bus] == grid.bus_area[grid.hvdc[0].bus])
+    scenario = dataclasses.replace(grid.scenario, load_scale_low=1.15, load_scale_high=1.2, monopole_probability=0.0)
+    emergency = dataclasses.replace(grid, controllable_loads=receiving, max_shed_fraction=0.1, scenario=scenario)
+    problem = ControlProblem(emergency)
+    plain = ACOptimum(ControlProblem(grid))
+    optimum = ACOptimum(problem)
+    oracle = RedispatchOracle(problem)
+    batch = SnapshotSampler(problem).sample(4, np.random.default_rng(5))
+    for i in range(4):
+        inputs, post = batch.post_inputs().rows(slice(i, i + 1)), batch.post.rows(slice(i, i + 1))
+        assert not plain.solve(inputs, post).feasible
+        best, out = optimum.solve(inputs, post), oracle.solve(inputs, post)
+        assert best.feasible and out.feasible and best.shed_mw.sum() > 50.0
+        assert out.shed_mw.sum() >= best.shed_mw.sum() - 1e-3
+        assert np.all(out.shed_mw[np.setdiff1d(np.arange(grid.n_load), receiving)] == 0.0)
+    ordinary = dataclasses.replace(emergency, scenario=grid.scenario)
+    calm = ControlProblem(ordinary)
+    batch = SnapshotSampler(calm).sample(4, np.random.default_rng(6))
+    for i in range(4):
+        out = RedispatchOracle(calm).solve(batch.post_inputs().rows(slice(i, i + 1)), batch.post.rows(slice(i, i + 1)))
+        assert out.feasible and out.shed_mw.sum() == 0.0

@@ -9,8 +9,9 @@ subject to
 solved with HiGHS (``highspy``), then checked with an AC power flow and re-linearised at the AC
 result. Two phases:
   1. restoration (today's re-dispatch): from the post-disturbance state, rounds whose total
-     movement is bounded by (1 + trust) |imbalance| + trust_mw, frequency back to nominal, until
-     the AC state is feasible;
+     movement is bounded by (1 + trust) |imbalance| + trust_mw, frequency back to nominal (where no
+     such round fits, once more with room for 4 x the MW still beyond the limits and within half the
+     frequency band), until the AC state is feasible;
   2. improvement (``refine_rounds`` > 0): a trust-region SLP from that feasible state. The
      imbalance left to primary response (within the frequency band) becomes a variable too; a
      unit's move is capped in proportion to its size (the step spreads over units); a step is kept
@@ -309,6 +310,13 @@ class RedispatchOracle:
             lin = run.linearise(state)
             total = (1.0 + self.trust) * abs(lin.imbalance) + self.trust_mw
             x, why = run.lp_step(state, lin, self.margin, self.move_penalty, total, None)
+            if x is None and why == "Infeasible":
+                # room to clear what the last round left beyond the limits (a round after an emergency's
+                # shedding has little imbalance left to move by), and half the frequency band left to primary
+                # response where reserves and sheddable load are short
+                excess = float(np.clip(run.measure(state) - p.limit_mw, 0.0, None).sum())
+                wider = total + 4.0 * excess
+                x, why = run.lp_step(state, lin, self.margin, self.move_penalty, wider, None, s_band=0.5 * run.s_max)
             if x is None:
                 reason = f"LP {('infeasible' if why == 'Infeasible' else why)} in round {rounds}"
                 break

@@ -158,11 +158,13 @@ class SnapshotRun:
         total_max: float,
         refine: RefineLimits | None,
         unit_cap: np.ndarray | None = None,
+        s_band: float = 0.0,
     ):
         """Solve the round's LP (adding violated rows until none is left out); returns (x, '') or
         (None, reason). ``refine``: None in restoration (no imbalance left to primary response, limits
         as they are); in the improvement phase its tightening applies, and a limit is then never
-        tighter than the present flow (a feasible state may have it inside the margin)."""
+        tighter than the present flow (a feasible state may have it inside the margin). ``s_band``: in
+        restoration, the imbalance the LP may leave to primary response (0: all of it covered)."""
         o, lp, limit, two_sided = self.oracle, self.lp, self.problem.limit_mw, self.problem.is_tie
         ctl, v = self.controllable, self.layout
         lf_gen, lf_load = lin.lf[self.gen_bus], lin.lf[self.load_bus]
@@ -191,7 +193,7 @@ class SnapshotRun:
         upper[v.shed] = np.clip(self.max_shed[ctl] - state.shed[ctl], 0.0, None)
         lower[v.shed] = 0.0
         if refine is None:
-            lower[v.s] = upper[v.s] = 0.0
+            lower[v.s], upper[v.s] = -s_band, s_band
         else:  # within the band, and moved by at most the step bound
             lower[v.s], upper[v.s] = refine.s_bounds(lin.imbalance, total_max)
         np.maximum(upper, lower, out=upper)
