@@ -368,3 +368,19 @@ def test_solve_log_replays_the_identical_solves(problem):
         replayed.append(problem.solve(inputs))
     problem.engine.v_init = saved
     assert np.array_equal(replayed[0].bus_vm_pu, batch.pre.bus_vm_pu)
+
+
+def test_cached_splits_follow_their_sampling_settings(grid, tmp_path):
+    """A run's cached split is reused only when made under the grid's sampling settings, and a grid with other
+    settings names its own (``_scenario_tag``), so that runs of both keep their splits apart."""
+    from gridrl.training.splits import _scenario_tag, cached_split
+
+    other = dataclasses.replace(grid, scenario=dataclasses.replace(grid.scenario, hvdc_scale=0.7))
+    assert _scenario_tag(grid) == "" and _scenario_tag(other).startswith("_sc")
+    config = DatasetConfig(n_snapshots=9, test_size=8, seed=2, oracle=False)
+    out = tmp_path / "split"
+    cached_split(grid, out, config, None)
+    made = (out / "meta.json").stat().st_mtime_ns
+    assert cached_split(grid, out, config, None)[2]["scenario"]["hvdc_scale"] == 1.0
+    assert (out / "meta.json").stat().st_mtime_ns == made  # reused
+    assert cached_split(other, out, config, None)[2]["scenario"]["hvdc_scale"] == 0.7  # made again
