@@ -384,3 +384,24 @@ def test_cached_splits_follow_their_sampling_settings(grid, tmp_path):
     assert cached_split(grid, out, config, None)[2]["scenario"]["hvdc_scale"] == 1.0
     assert (out / "meta.json").stat().st_mtime_ns == made  # reused
     assert cached_split(other, out, config, None)[2]["scenario"]["hvdc_scale"] == 0.7  # made again
+
+
+def _make_shared_split(args):
+    from gridrl.grid import load_grid as load
+    from gridrl.training.splits import cached_split
+
+    out, seed = args
+    _, test, _ = cached_split(load("ieee39"), out, DatasetConfig(n_snapshots=65, test_size=64, seed=seed), None)
+    return test["load_p_mw"].numpy()
+
+
+def test_runs_started_together_share_a_cached_split(tmp_path):
+    """Two processes asking for the same cached split at once: one makes it, the other waits and reads it (before
+    the lock, the second died when the first removed the work folder they shared)."""
+    import multiprocessing as mp
+
+    out = tmp_path / "shared"
+    with mp.get_context("spawn").Pool(2) as pool:
+        first, second = pool.map(_make_shared_split, [(out, 3), (out, 3)])
+    np.testing.assert_array_equal(first, second)
+    assert (out / "meta.json").is_file() and not work_dir_of(out).exists()

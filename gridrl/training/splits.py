@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+from contextlib import contextmanager
 from pathlib import Path
 
 from omegaconf import DictConfig
@@ -81,10 +82,32 @@ def _scenario_tag(grid) -> str:
 
 def cached_split(grid, out: Path, config: DatasetConfig | None, fingerprint: str | None):
     """``load_dataset(out)``, made first with ``config`` (None: a saved dataset, used as it is) where the
-    cached one is missing or was made by another dataset version, grid layout or settings."""
-    if config is not None and not _cache_is_current(grid, out, config, fingerprint):
-        make_dataset(grid, config, out_dir=out, progress=False, restart=True)
+    cached one is missing or was made by another dataset version, grid layout or settings. Runs started
+    together (a sweep) make a shared split one at a time: the others wait, then read it."""
+    if config is not None:
+        with _making(out):
+            if not _cache_is_current(grid, out, config, fingerprint):
+                make_dataset(grid, config, out_dir=out, progress=False, restart=True)
     return load_dataset(out)
+
+
+@contextmanager
+def _making(out: Path):
+    """An exclusive lock on ``<out>.lock`` while a cached split is checked and made (POSIX advisory locks;
+    without them, where ``fcntl`` is missing, no lock)."""
+    try:
+        import fcntl
+    except ImportError:
+        yield
+        return
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with open(out.with_name(out.name + ".lock"), "w") as handle:
+        fcntl.flock(handle, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
 
 
 def _cache_is_current(grid, out: Path, config: DatasetConfig, fingerprint: str | None) -> bool:
