@@ -104,7 +104,7 @@ def summary_row(name: str, report: dict) -> dict:
     ensemble = next((b for label, b in by_label.items() if label.startswith("validated ensemble")), None)
     benchmark = next(b for label, b in by_label.items() if label.startswith("benchmark"))
     optimum = next((b for label, b in by_label.items() if label.startswith("AC-OPF optimum")), None)
-    row["benchmark_overflow"] = 1.0 - benchmark["success_rate"]
+    row["benchmark_unsolved"] = 1.0 - benchmark["success_rate"]
     row["optimum_solved"] = optimum["success_rate"] if optimum else None
     if ensemble:
         sources = ensemble.get("decisions_by_source", {})
@@ -128,7 +128,7 @@ def drift_markdown(rows: list[dict]) -> str:
     lines = [head]
     for r in rows:
         lines.append(
-            f"| {r['split']} | {r['snapshots']} | {pct(r['benchmark_overflow'])} | {pct(r['optimum_solved'])} | "
+            f"| {r['split']} | {r['snapshots']} | {pct(r['benchmark_unsolved'])} | {pct(r['optimum_solved'])} | "
             f"{_percent_range(r['ssac_success'])} | {_range(r['ssac_share'], '.3f')} | "
             f"{_percent_range(r['sac_success'])} | "
             f"{_range(r['sac_share'], '.3f')} | {pct(r.get('ensemble_success'))} | "
