@@ -160,8 +160,7 @@ class EnsembleDecider:
         self.policies = list(policies)
         self.fallback, self.objective = fallback, objective
         self.validation_threads = int(validation_threads or self._default_threads())
-        uses_oracle = fallback in ("oracle", "oracle_optimum")
-        self.oracle = oracle if oracle is not None or not uses_oracle else RedispatchOracle(problem)
+        self.oracle = oracle if oracle is not None or fallback == "benchmark" else RedispatchOracle(problem)
         self.optimum = None
         if fallback == "oracle_optimum":  # built here (refused here for a grid it does not model), not mid-decision
             from gridrl.scenarios.optimum import ACOptimum
@@ -411,7 +410,7 @@ class EnsembleDecider:
         """The oracle's re-dispatch where it is feasible (``fallback="oracle"`` or ``"oracle_optimum"``), else the
         AC optimum's where it is feasible (``"oracle_optimum"``), else the proportional benchmark's, with
         ``reason`` extended by what failed."""
-        if self.fallback in ("oracle", "oracle_optimum"):
+        if self.fallback != "benchmark":
             out = self.oracle.solve(snap.inputs(), post)
             if out.feasible:
                 return self._feasible_fallback("oracle", out, reason)

@@ -175,7 +175,7 @@ def redispatch_action(
     action = np.divide(plant_move, reserve, out=np.zeros_like(plant_move), where=reserve > 1e-9)
     if len(g.controllable_loads):
         loads = g.controllable_loads
-        sheddable = g.max_shed_fraction * np.clip(load_p_mw[:, loads], 0.0, None)
+        sheddable = g.sheddable_mw(load_p_mw)
         shed = np.asarray(target_shed_mw, dtype=np.float64)[:, loads]
         action = np.concatenate(
             [action, np.divide(shed, sheddable, out=np.zeros_like(shed), where=sheddable > 1e-9)], axis=1

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import numpy as np
 import torch
 from tensordict import TensorDictBase
 from torchrl.data import Composite, Unbounded
@@ -16,6 +15,8 @@ C_SYS_KEYS = ("loss_mw", "production_cost_per_h")  # eq. 19: system losses or pr
 #: C_sys a safe decision may reach, as a multiple of the nominal operating point's (loads up to 110 %
 #: and a re-dispatch away from the nominal dispatch): eq. 22 keeps safe rewards positive up to it
 C_SYS_MARGIN = 1.5
+#: MW of C_sys one MW of shed load costs in eq. 22 (``FrequencyControlReward``'s default)
+SHED_WEIGHT = 10.0
 
 
 def nominal_c_sys(problem, c_sys: str = "loss_mw") -> float:
@@ -29,14 +30,11 @@ def max_shed_mw(problem) -> float:
     """The most demand eq. 18 can shed on ``problem``'s grid: every controllable load's sheddable share of its
     demand at the scenario's highest load scale."""
     g = problem.grid
-    if not len(g.controllable_loads):
-        return 0.0
-    demand = np.clip(problem.nominal.load_p_mw[g.controllable_loads], 0.0, None) * g.scenario.load_scale_high
-    return float(g.max_shed_fraction * demand.sum())
+    return float(g.sheddable_mw(problem.nominal.load_p_mw * g.scenario.load_scale_high).sum())
 
 
 def safe_reward_floor(
-    problem, e1: float = 1.0, e2: float = 100.0, c_sys: str = "loss_mw", shed_weight: float = 10.0
+    problem, e1: float = 1.0, e2: float = 100.0, c_sys: str = "loss_mw", shed_weight: float = SHED_WEIGHT
 ) -> float:
     """E1 - (C_SYS_MARGIN * C_sys(nominal) + shed_weight * max_shed_mw) / E2: the least eq. 22 pays a safe
     decision on this grid, however much it sheds (the shedding term: grids with controllable loads).
@@ -97,7 +95,7 @@ class FrequencyControlReward(_StepSignal):
         variant: str = "strict",
         freq_tolerance_hz: float = 0.02,
         diverged_reward: float = -10.0,
-        shed_weight: float = 10.0,
+        shed_weight: float = SHED_WEIGHT,
     ):
         if variant not in REWARD_VARIANTS:
             raise ValueError(f"reward variant must be one of {REWARD_VARIANTS}, got {variant!r}")

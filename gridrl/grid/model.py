@@ -320,6 +320,11 @@ class Grid:
             object.__setattr__(self, "_islanding_cache", cached)
         return cached
 
+    def sheddable_mw(self, load_p_mw: np.ndarray) -> np.ndarray:
+        """(..., n_controllable) the most each controllable load may shed of the demands ``load_p_mw``
+        (..., n_load): ``max_shed_fraction`` of its positive demand."""
+        return self.max_shed_fraction * np.clip(load_p_mw[..., self.controllable_loads], 0.0, None)
+
     def outage_candidate_rows(self) -> np.ndarray:
         """Branch rows a scenario may take out of service.
 

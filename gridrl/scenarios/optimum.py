@@ -352,8 +352,7 @@ class ACOptimum:
         ubx = self._ubx
         if len(self._controllable):
             ubx = ubx.copy()
-            sheddable = p.grid.max_shed_fraction * np.clip(inputs.load_p_mw[0, self._controllable], 0.0, None)
-            ubx[self._i_s + 1 :] = sheddable / self._base
+            ubx[self._i_s + 1 :] = p.grid.sheddable_mw(inputs.load_p_mw[0]) / self._base
         t1 = time.perf_counter()
         sol = self._solver(x0=x0, p=params, lbx=self._lbx, ubx=ubx, lbg=self._lbg, ubg=self._ubg)
         ipopt_ms = 1e3 * (time.perf_counter() - t1)

@@ -14,6 +14,7 @@ from gridrl.envs.transforms import (
     C_SYS_KEYS,
     C_SYS_MARGIN,
     REWARD_VARIANTS,
+    SHED_WEIGHT,
     max_shed_mw,
     nominal_c_sys,
     safe_reward_floor,
@@ -237,7 +238,7 @@ def init_policy_path(cfg: DictConfig) -> Path | None:
 def check_reward_offset(cfg: DictConfig, problem) -> None:
     """Eq. 22's safe branch stays above its unsafe one on ``problem``'s grid (``safe_reward_floor``)."""
     reward = cfg.env.reward
-    shed_weight = float(reward.get("shed_weight", 10.0))
+    shed_weight = float(reward.get("shed_weight", SHED_WEIGHT))
     floor = safe_reward_floor(problem, float(reward.e1), float(reward.e2), str(reward.c_sys), shed_weight)
     if floor <= 0:
         c_nominal = nominal_c_sys(problem, str(reward.c_sys))
