@@ -262,6 +262,7 @@ class StubOptimum:
             "gen_setpoint_mw": inputs.gen_p_mw + 1.0,
             "imbalance_mw": np.zeros(n),
             "solve_ms": np.full(n, 12.5),
+            "shed_mw": np.full((n, self.problem.grid.n_load), 0.5),
         }
 
 
@@ -273,6 +274,7 @@ def test_optimum_labels_the_test_split(grid, tmp_path, monkeypatch):
     assert sorted(test["optimum"].keys()) == sorted(OPTIMUM_FIELDS + ("labelled",))
     assert test["optimum", "labelled"].all()
     assert test["optimum", "gen_setpoint_mw"].shape == (20, grid.n_gen)
+    assert test["optimum", "shed_mw"].shape == (20, grid.n_load) and (test["optimum", "shed_mw"] == 0.5).all()
     assert test["optimum", "feasible"].dtype == torch.bool and test["optimum", "feasible"].all()
     np.testing.assert_array_equal(test["optimum", "gen_setpoint_mw"].numpy(), test["gen_setpoint_mw"].numpy() + 1.0)
     np.testing.assert_array_equal(test["optimum", "loss_mw"].numpy(), test["post", "loss_mw"].numpy() - 1.0)

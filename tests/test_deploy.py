@@ -286,3 +286,46 @@ def test_optimum_fallback_where_the_oracle_fails(problem, tmp_path, test_split):
     assert "optimum" in sources
     with pytest.raises(ValueError, match="fallback must be one of"):
         EnsembleDecider.from_runs(problem, paths, fallback="optimum")
+
+
+def test_the_ensemble_prefers_the_least_shedding_then_the_least_losses(grid, problem, test_split):
+    """On a grid with controllable loads, of two feasible proposals (the oracle's re-dispatch, one of them also
+    shedding 2 % at every load) the one that sheds nothing is executed, although the other has the lower losses
+    (less demand to carry): shed MW rank above loss MW, as in the AC optimum's objective."""
+    import dataclasses
+
+    from gridrl.envs.frequency_env import redispatch_action
+    from gridrl.scenarios.oracle import RedispatchOracle
+    from gridrl.scenarios.problem import ControlProblem
+
+    sheddable = dataclasses.replace(grid, controllable_loads=np.arange(grid.n_load))
+    shed_problem, oracle = ControlProblem(sheddable), RedispatchOracle(problem)
+
+    class Proposal:  # the action set for the snapshot at hand
+        def __init__(self, shed_share: float):
+            self.shed_share, self.action = shed_share, torch.zeros(1, sheddable.n_plant + sheddable.n_load)
+
+        def __call__(self, obs):
+            return self.action.expand(obs.shape[0], -1)
+
+    proposals = [Proposal(0.02), Proposal(0.0)]
+    decider = EnsembleDecider(shed_problem, proposals, fallback="benchmark")
+    compared = 0
+    for i in range(8):
+        snap = Snapshot.from_mapping(test_split[i])
+        out = oracle.solve(snap.inputs(), problem.solve(snap.inputs()))
+        no_shed = np.zeros((1, sheddable.n_load))
+        action = redispatch_action(
+            shed_problem, snap.gen_setpoint_mw[None], out.gen_setpoint_mw[None], snap.load_p_mw[None], no_shed
+        )
+        for p in proposals:
+            p.action = torch.as_tensor(action, dtype=torch.float32)
+            p.action[0, sheddable.n_plant :] = p.shed_share
+        decision = decider.decide(test_split[i])
+        shedding, plain = decision.candidates
+        if not (shedding.feasible and plain.feasible):
+            continue
+        compared += 1
+        assert shedding.loss_mw < plain.loss_mw  # shedding lowers the losses ...
+        assert decision.source == "agent 1" and not decision.shed_mw.any()  # ... and is not chosen
+    assert compared >= 4

@@ -208,10 +208,10 @@ def test_grid_presets_pay_every_safe_decision_more_than_an_overflow(name):
             check_reward_offset(cfg, problem)
 
 
-def test_shedding_costs_its_weight_in_either_branch(grid):
+def test_shedding_costs_its_weight_in_the_safe_branch(grid):
     """On a grid with controllable loads the env reports the demand shed (``shed_mw``) and the reward charges
-    ``shed_weight`` MW of losses per MW shed in both branches of eq. 22; without shedding the reward is eq. 22's.
-    The reward offset check counts the most that can be shed."""
+    ``shed_weight`` MW of losses per MW shed in eq. 22's safe branch, leaving the unsafe branch as printed; without
+    shedding the reward is eq. 22's. The reward offset check counts the most that can be shed."""
     import dataclasses
 
     from hydra import compose, initialize_config_dir
@@ -235,8 +235,14 @@ def test_shedding_costs_its_weight_in_either_branch(grid):
     np.testing.assert_allclose(shed[:8].numpy(), expected, rtol=1e-6)
     assert (shed[8:] == 0).all()
     weighted, free = FrequencyControlReward(shed_weight=10.0), FrequencyControlReward(shed_weight=0.0)
+    out = out.clone()
+    out["overflow_mw"][:4], out["freq_dev_hz"][:4] = 0.0, 0.0  # the first four made safe: shedding in either branch
     difference = (free.compute(out).double() - weighted.compute(out).double())[:, 0]
-    np.testing.assert_allclose(difference.numpy(), (10.0 * shed / 100.0).numpy(), rtol=1e-5, atol=1e-6)
+    safe = ((out["overflow_mw"] == 0).all(-1) & (out["freq_dev_hz"].abs() <= 0.02)[:, 0]).numpy()
+    assert safe[:8].any() and (~safe[:8]).any()
+    np.testing.assert_allclose(
+        difference.numpy(), np.where(safe, 10.0 * shed.numpy() / 100.0, 0.0), rtol=1e-5, atol=1e-6
+    )
     assert max_shed_mw(problem) == pytest.approx(0.1 * 1.1 * np.clip(problem.nominal.load_p_mw[:5], 0, None).sum())
     with initialize_config_dir(config_dir=CONF, version_base=None):
         cfg = compose("train", overrides=["env.reward.e1=2.0"])

@@ -195,6 +195,42 @@ def test_shares_and_the_loss_gap_to_the_optimum_by_hand():
     assert "optimum_gap_pct" not in no_optimum.shares(np.array([104.0, 114.0, 100.0]), np.array([True] * 3))
 
 
+def test_shedding_against_the_optimums_minimum_by_hand():
+    """Four snapshots on a grid with controllable loads: the optimum sheds on the first two (one of which the agent
+    leaves unsolved), nothing on the third and cannot solve the fourth. The agent's shed is compared where the
+    optimum sheds, its shedding on the third is unnecessary, the fourth counts nowhere; a grid without
+    controllable loads has no such block."""
+    from types import SimpleNamespace
+
+    from gridrl.report.evaluation import by_shedding
+    from gridrl.report.tables import shedding_table
+    from gridrl.training.evaluation import References
+
+    ok = np.array([True, True, True, False])
+    refs = References(
+        bench_loss=np.full(4, 100.0),
+        oracle_ok=ok,
+        oracle_loss=np.full(4, 90.0),
+        optimum_ok=ok,
+        optimum_loss=np.full(4, 80.0),
+        oracle_shed=np.array([120.0, 60.0, 0.0, np.nan]),
+        optimum_shed=np.array([100.0, 50.0, 1e-6, np.nan]),
+    )
+    problem = SimpleNamespace(grid=SimpleNamespace(controllable_loads=np.array([3, 5])))
+    out = by_shedding(problem, refs, np.array([True, False, True, True]), np.array([110.0, 40.0, 2.0, 30.0]))
+    s = out["shedding"]
+    assert s["reference"] == "optimum" and s["needed_snapshots"] == 2 and s["none_needed_snapshots"] == 1
+    assert np.isclose(s["mean_shed_mw_where_needed"], 75.0) and np.isclose(
+        s["reference_mean_shed_mw_where_needed"], 75.0
+    )
+    assert np.isclose(s["success_rate_where_needed"], 0.5) and np.isclose(s["shed_over_minimum"], 1.1)
+    assert s["unnecessary_shed_snapshots"] == 1 and np.isclose(s["unnecessary_shed_mw"], 2.0)
+    line = shedding_table([{"label": "agent", **out}]).splitlines()[-1]
+    assert line.startswith("| agent | 2 | 75.000 | 75.000 | 1.100 | 50.0") and line.endswith("| 1 | 1 | 2.000 |")
+    plain = SimpleNamespace(grid=SimpleNamespace(controllable_loads=np.array([], dtype=int)))
+    assert by_shedding(plain, refs, ok, np.zeros(4)) == {}
+
+
 def test_saving_policies_drops_the_shared_projections_no_policy_names(tmp_path):
     """A report written into a folder that held an earlier report's policies keeps one projection per grid."""
     import shutil

@@ -21,6 +21,13 @@ def _size(folder: Path) -> int:
     return sum(f.stat().st_size for f in folder.rglob("*") if f.is_file())
 
 
+def _raw_input_layers(policy_file: Path) -> list[str]:
+    """The actor weights of a policy file that take the raw observation as their input."""
+    state = torch.load(policy_file, weights_only=True, map_location="cpu")
+    obs_size = int(state["meta"]["obs_size"])
+    return [k for k, v in state["actor"].items() if torch.is_tensor(v) and v.ndim == 2 and v.shape[1] == obs_size]
+
+
 def test_results_of_the_first_three_grids_stay_under_25_mb():
     total = sum(_size(RESULTS / g) for g in FIRST_GRIDS)
     assert total < 25 * MIB, f"docs/results of {FIRST_GRIDS}: {total / MIB:.1f} MiB"
@@ -37,8 +44,14 @@ def test_each_grid_stores_one_projection_and_small_agents(grid):
     projections = list(folder.rglob("projection_*.pt"))
     assert len(projections) <= 1, f"{grid}: shared projections stored more than once: {projections}"
     agents = [p for p in folder.rglob("policies/*.pt")]
-    big = [f"{p.relative_to(RESULTS)} ({p.stat().st_size / MIB:.2f} MiB)" for p in agents if p.stat().st_size > MIB]
-    assert not big, f"agents over 1 MiB (a large input layer belongs in the shared projection): {big}"
+    if projections:  # the observation's input layer is the projection's: no agent reads the raw observation
+        wide = [f"{p.relative_to(RESULTS)}: {key}" for p in agents for key in _raw_input_layers(p)]
+        assert not wide, (
+            f"agents holding an input layer over the raw observation (it belongs in the projection): {wide}"
+        )
+    else:
+        big = [f"{p.relative_to(RESULTS)} ({p.stat().st_size / MIB:.2f} MiB)" for p in agents if p.stat().st_size > MIB]
+        assert not big, f"agents over 1 MiB (a large input layer belongs in a shared projection): {big}"
     policy_folders = {p.parent for p in agents}
     assert len(policy_folders) <= 2, f"{grid}: policy folders {sorted(map(str, policy_folders))}"
 

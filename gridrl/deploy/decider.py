@@ -31,7 +31,7 @@ from gridrl.envs.frequency_env import ACTION_MODES, production_cost_per_h
 from gridrl.powerflow import PowerFlowInputs, PowerFlowResult
 from gridrl.scenarios.dataset import grid_fingerprint
 from gridrl.scenarios.oracle import RedispatchOracle
-from gridrl.scenarios.problem import ControlProblem, complex_voltage
+from gridrl.scenarios.problem import SHED_RANK_WEIGHT, ControlProblem, complex_voltage
 from gridrl.training.checkpoint import read_checkpoint
 
 #: what decides where no agent's action passes validation, each stage tried in turn until one is feasible:
@@ -275,16 +275,25 @@ class EnsembleDecider:
             actions.append(policy.act_on_features(features[first]))
         return np.concatenate([a.cpu().numpy().reshape(1, -1) for a in actions])
 
-    def _estimate(self, post: PowerFlowResult, inputs: PowerFlowInputs, setpoints: np.ndarray) -> np.ndarray:
+    def _estimate(
+        self, post: PowerFlowResult, inputs: PowerFlowInputs, setpoints: np.ndarray, shed_mw: np.ndarray
+    ) -> np.ndarray:
         """(m,) the ranking of ``validation="ranked"``: each proposal's DC estimate of its loss change from the
-        snapshot's state (``PowerFlowEngine.dc_loss_change_mw``), or its production cost at its setpoints."""
+        snapshot's state (``PowerFlowEngine.dc_loss_change_mw``), or its production cost at its setpoints, plus
+        ``SHED_RANK_WEIGHT`` x the MW it sheds (``shed_mw``, (m,))."""
         if self.objective == "production_cost_per_h":
-            return production_cost_per_h(self.grid, setpoints)
-        estimate = self.problem.engine.dc_loss_change_mw(post, inputs)
-        return np.zeros(len(setpoints)) if estimate is None else estimate
+            estimate = production_cost_per_h(self.grid, setpoints)
+        else:
+            estimate = self.problem.engine.dc_loss_change_mw(post, inputs)
+        return (np.zeros(len(setpoints)) if estimate is None else estimate) + SHED_RANK_WEIGHT * shed_mw
 
     def _validate(
-        self, post: PowerFlowResult, inputs: PowerFlowInputs, setpoints: np.ndarray, rows: np.ndarray
+        self,
+        post: PowerFlowResult,
+        inputs: PowerFlowInputs,
+        setpoints: np.ndarray,
+        shed_mw: np.ndarray,
+        rows: np.ndarray,
     ) -> _Validation:
         """AC power flows of the proposals ``rows`` on parallel threads. Warm-started from the snapshot's state,
         moved by the DC response to the proposals' mean change of injections where the engine takes the chord
@@ -298,7 +307,8 @@ class EnsembleDecider:
             n_threads=min(len(rows), self.validation_threads),
         )
         ok, count = self._feasible(res, setpoints[rows])
-        return _Validation(rows=rows, result=res, feasible=ok, overflow_count=count, objective=self._objective(res))
+        objective = self._objective(res, shed_mw[rows])
+        return _Validation(rows=rows, result=res, feasible=ok, overflow_count=count, objective=objective)
 
     def _feasible(self, res: PowerFlowResult, gen_setpoint_mw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """((m,) feasible (``ControlProblem.solved``), (m,) overflow count) of the solved states ``res``."""
@@ -306,9 +316,11 @@ class EnsembleDecider:
         ok = self.problem.solved(res, gen_setpoint_mw, count)
         return ok, count
 
-    def _objective(self, res: PowerFlowResult) -> np.ndarray:
-        """(m,) what ranks feasible states: their losses (MW) or their production cost (per h)."""
-        return res.loss_mw if self.objective == "loss_mw" else production_cost_per_h(self.grid, res.gen_p_mw)
+    def _objective(self, res: PowerFlowResult, shed_mw: np.ndarray) -> np.ndarray:
+        """(m,) what ranks feasible states: their losses (MW) or their production cost (per h), plus
+        ``SHED_RANK_WEIGHT`` x the MW each sheds (``shed_mw``, (m,))."""
+        cost = res.loss_mw if self.objective == "loss_mw" else production_cost_per_h(self.grid, res.gen_p_mw)
+        return cost + SHED_RANK_WEIGHT * shed_mw
 
     @staticmethod
     def _non_finite(i: int, action: np.ndarray) -> str:
@@ -354,14 +366,14 @@ class EnsembleDecider:
                 imbalance_mw=np.repeat(post.primary_response_mw, m),
                 mode=self._action_modes[valid],
             )
-            inputs = snap.inputs(setpoints, shed)
+            inputs, shed_mw = snap.inputs(setpoints, shed), shed.sum(axis=1)
             rows, estimate = np.arange(m), None
             if self.validation == "ranked" and m > 1:
-                estimate = self._estimate(post, inputs, setpoints)
+                estimate = self._estimate(post, inputs, setpoints, shed_mw)
                 rows = np.argsort(estimate, kind="stable")
-            checked = self._validate(post, inputs, setpoints, rows[:1] if estimate is not None else rows)
+            checked = self._validate(post, inputs, setpoints, shed_mw, rows[:1] if estimate is not None else rows)
             if estimate is not None and not checked.feasible.any():  # the predicted best failed: validate the rest
-                checked = checked.followed_by(self._validate(post, inputs, setpoints, rows[1:]))
+                checked = checked.followed_by(self._validate(post, inputs, setpoints, shed_mw, rows[1:]))
             by_agent.update(checked.candidates(valid, estimate))
         candidates = [by_agent[i] for i in range(n)]
         t3 = time.perf_counter()

@@ -21,8 +21,9 @@ class Candidate(Mapping):
         ``freq_dev_hz``, ``overflow_count`` and ``loss_mw`` are the validated state's. A finite proposal not
         validated (``validation="ranked"`` validated a better-ranked feasible one first) has them None.
     loss_estimate_mw: the ranking's estimate of ``validation="ranked"`` (the objective's: the DC loss change
-        in MW, or the production cost per h under ``objective="production_cost_per_h"``); None with
-        ``validation="all"`` and for a refused proposal.
+        in MW, or the production cost per h under ``objective="production_cost_per_h"``, plus ``SHED_RANK_WEIGHT``
+        x the MW the proposal sheds on a grid with controllable loads); None with ``validation="all"`` and for a
+        refused proposal.
 
     It also reads as a read-only mapping keyed by field name (``candidate["feasible"]``,
     ``candidate.get("validated")``, ``dict(candidate)``).

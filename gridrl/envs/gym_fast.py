@@ -193,7 +193,7 @@ class RowOutputs:
         if ok:
             value = r.e1 - (out.c_sys + r.shed_weight * shed) / r.e2
         else:
-            value = -d_overflow / r.e3 - abs(info["imbalance_mw"]) / r.e4 - r.shed_weight * shed / r.e2
+            value = -d_overflow / r.e3 - abs(info["imbalance_mw"]) / r.e4
         return float(np.float32(value))
 
     def cost(self, out: Emitted) -> float:

@@ -71,11 +71,13 @@ class FrequencyControlReward(_StepSignal):
     D_p (eq. 21) = |imbalance still taken up by primary response| (MW): what the re-dispatch and
     load shedding left uncovered of the lost power, losses included.
 
-    Load shed (``shed_mw``, the demand eq. 18 shed) costs ``shed_weight`` units of C_sys per MW in either branch:
-    beyond the paper, which asks to avoid shedding "unless necessary" without a cost; 10 MW of losses per MW
-    shed ranks any shed MW above the losses it could save (a marginal loss factor is well below 1), and being in
-    both branches it never makes an unsafe decision pay more than a safe one with the same shed. 0 on grids
-    without controllable loads, where the reward is eq. 22's.
+    Load shed (``shed_mw``, the demand eq. 18 shed) costs ``shed_weight`` units of C_sys per MW in the safe
+    branch: beyond the paper, which asks to avoid shedding "unless necessary" without a cost; 10 MW of losses per
+    MW shed ranks any shed MW above the losses it could save (a marginal loss factor is well below 1). The unsafe
+    branch is eq. 22's as printed, so there shedding pays as it clears overflows and covers the imbalance (charged
+    there too, a partial shed on the way to a feasible one only costs), and an unsafe decision still earns at most
+    0, below every safe one however much it sheds (``safe_reward_floor`` counts the most that can be shed). 0 on
+    grids without controllable loads, where the reward is eq. 22's.
 
     variant "paper": R = E1 - C_sys / E2 if D_overflow == 0 else -D_overflow / E3 - D_p / E4.
     variant "strict" (default): the positive branch also needs |delta f| <= the tolerance; otherwise
@@ -121,7 +123,7 @@ class FrequencyControlReward(_StepSignal):
         reward = torch.where(
             ok,
             self.e1 - (c_sys + self.shed_weight * shed) / self.e2,
-            -d_overflow / self.e3 - d_p / self.e4 - self.shed_weight * shed / self.e2,
+            -d_overflow / self.e3 - d_p / self.e4,
         )
         reward = torch.where(td.get("converged"), reward, torch.full_like(reward, self.diverged_reward))
         return reward.float()

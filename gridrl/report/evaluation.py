@@ -121,6 +121,7 @@ def evaluate_agent(
         "train_command": record["train_command"],
         **({"float16_vs_float32": half_check} if half else {}),
         **by_outage(test, ref, snap["solved"], snap["loss_mw"]),
+        **by_shedding(problem, ref, snap["solved"], snap["shed_mw"]),
     }
     pure = before_greedy(run, record, problem, test, ref, env_cfg, split_id)
     if pure is not None:
@@ -166,6 +167,43 @@ def by_outage(test, ref: References, solved: np.ndarray, loss: np.ndarray) -> di
     return {"by_outage": parts}
 
 
+#: MW (summed over the loads) below which a decision counts as shedding nothing: the AC optimum's interior-point
+#: solution leaves shed variables at about 1e-6 MW where it sheds nothing
+SHED_RESOLUTION_MW = 0.1
+
+
+def by_shedding(problem: ControlProblem, ref: References, solved: np.ndarray, shed_mw: np.ndarray) -> dict:
+    """``{"shedding": ...}`` on a grid with controllable loads ({} elsewhere): a decision maker's (N,) shed MW
+    against the minimum the AC optimum sheds (the oracle's where the split has no optimum), on the snapshots the
+    reference solves. ``needed``: the reference sheds more than ``SHED_RESOLUTION_MW``; there, the decision's
+    mean shed, the reference's, the success rate and, where both solve, the decision's shed over the reference's
+    minimum. ``unnecessary``: snapshots where the reference sheds nothing and the decision sheds more than the
+    resolution, and the MW it sheds on all of those the reference solves without shedding (the paper's "avoid
+    shedding load unless necessary")."""
+    if not len(problem.grid.controllable_loads):
+        return {}
+    name = "optimum" if ref.has_optimum else "oracle"
+    ok, ref_shed = getattr(ref, f"{name}_ok"), getattr(ref, f"{name}_shed")
+    needed = ok & (np.nan_to_num(ref_shed) > SHED_RESOLUTION_MW)
+    none_needed = ok & ~needed
+    both = needed & solved
+    mean = lambda a, m: float(a[m].mean()) if m.any() else float("nan")  # noqa: E731
+    return {
+        "shedding": {
+            "reference": name,
+            "resolution_mw": SHED_RESOLUTION_MW,
+            "needed_snapshots": int(needed.sum()),
+            "mean_shed_mw_where_needed": mean(shed_mw, needed),
+            "reference_mean_shed_mw_where_needed": mean(ref_shed, needed),
+            "success_rate_where_needed": mean(solved.astype(float), needed),
+            "shed_over_minimum": float(shed_mw[both].sum() / ref_shed[both].sum()) if both.any() else float("nan"),
+            "none_needed_snapshots": int(none_needed.sum()),
+            "unnecessary_shed_snapshots": int((shed_mw[none_needed] > SHED_RESOLUTION_MW).sum()),
+            "unnecessary_shed_mw": float(shed_mw[none_needed].sum()),
+        }
+    }
+
+
 def adopt_report_figures(evaluations: list[AgentEvaluation], baselines: list[dict], split_id: str) -> None:
     """For agents read from the policy files of a report made before those kept their records: their figures
     before the greedy step from that report, when its baseline rows are this split's (``baseline_identity``)."""
@@ -209,6 +247,7 @@ def baseline_rows(problem: ControlProblem, test, ref: References) -> list[dict]:
             "mean_loss_diff_pct": 0.0,
             **ref.shares(ref.bench_loss, bench_freq_ok & (bench_counts == 0)),
             **by_outage(test, ref, bench_freq_ok & (bench_counts == 0), ref.bench_loss),
+            **by_shedding(problem, ref, bench_freq_ok & (bench_counts == 0), np.zeros(n)),
         },
         {
             "label": "oracle (LP + AC re-dispatch)",
@@ -216,6 +255,7 @@ def baseline_rows(problem: ControlProblem, test, ref: References) -> list[dict]:
             "mean_loss_diff_pct": float(np.nanmean(oracle_diff)),
             **ref.shares(ref.oracle_loss, ref.oracle_ok),
             **by_outage(test, ref, ref.oracle_ok, ref.oracle_loss),
+            **by_shedding(problem, ref, ref.oracle_ok, ref.oracle_shed),
         },
     ]
     if ref.has_optimum:
@@ -227,6 +267,7 @@ def baseline_rows(problem: ControlProblem, test, ref: References) -> list[dict]:
                 "mean_loss_diff_pct": float(np.nanmean(optimum_diff)),
                 **ref.shares(ref.optimum_loss, ref.optimum_ok),
                 **by_outage(test, ref, ref.optimum_ok, ref.optimum_loss),
+                **by_shedding(problem, ref, ref.optimum_ok, ref.optimum_shed),
             }
         )
     return rows
@@ -251,17 +292,18 @@ def evaluate_ensemble(
     """The ``EnsembleDecider`` of ``policies`` (``fallback``, ``validation`` mode) deciding every test snapshot."""
     decider = EnsembleDecider(problem, policies, fallback=fallback, validation=validation)
     n = test.batch_size[0]
-    solved, counts, freq_ok, loss, totals, sources = [], [], [], [], [], {}
+    solved, counts, freq_ok, loss, shed, totals, sources = [], [], [], [], [], [], {}
     for i in range(n):
         row = test[i]
         post = stored_result(row, "post")
         d = decider.decide(Snapshot.from_mapping(row), post=post)
         solved.append(d.feasible), counts.append(d.overflow_count), loss.append(d.loss_mw)
+        shed.append(float(d.shed_mw.sum()))
         freq_ok.append(abs(d.freq_dev_hz) <= problem.freq_tolerance_hz)
         kind = d.source.split()[0]
         sources[kind] = sources.get(kind, 0) + 1
         totals.append(d.timings_ms["total"])
-    solved, counts, loss, freq_ok = map(np.asarray, (solved, counts, loss, freq_ok))
+    solved, counts, loss, freq_ok, shed = map(np.asarray, (solved, counts, loss, freq_ok, shed))
     feasible_ref = ref.optimum_ok if ref.has_optimum else ref.oracle_ok
     unsafe = int(((counts > 0) & feasible_ref).sum())
     row = {
@@ -278,5 +320,6 @@ def evaluate_ensemble(
         "decisions_by_source": sources,
         "overflow_where_reference_feasible": unsafe,
         **by_outage(test, ref, solved, loss),
+        **by_shedding(problem, ref, solved, shed),
     }
     return EnsembleEvaluation(row=row, overflow_counts=counts)

@@ -57,6 +57,26 @@ def by_outage_table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def shedding_table(rows: list[dict]) -> str:
+    """Load shedding against the reference's minimum, one line per row that has it (``by_shedding``): where the
+    reference sheds, the mean MW of each and the success; where it sheds nothing, the snapshots shed on anyway."""
+    lines = [
+        "| Agent | snapshots needing shed | mean shed (MW) | reference's minimum (MW) | shed / minimum | success (%) "
+        "| snapshots needing none | shed on anyway | MW shed there |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for row in rows:
+        s = row["shedding"]
+        label = row.get("label") or f"{row['algo']} seed {row['seed']}"
+        lines.append(
+            f"| {label} | {s['needed_snapshots']} | {_fmt(s['mean_shed_mw_where_needed'])} | "
+            f"{_fmt(s['reference_mean_shed_mw_where_needed'])} | {_fmt(s['shed_over_minimum'])} | "
+            f"{_fmt(s['success_rate_where_needed'], pct=True)} | {s['none_needed_snapshots']} | "
+            f"{s['unnecessary_shed_snapshots']} | {_fmt(s['unnecessary_shed_mw'])} |"
+        )
+    return "\n".join(lines)
+
+
 def _greedy_cell(greedy: dict | None) -> str:
     """The training table's summary of a run's greedy improvement (conf/greedy/)."""
     if not greedy:
@@ -155,6 +175,16 @@ def report_markdown(report: dict, counts: dict) -> str:
     split = [r for r in report["agents"] + report["baselines"] if r.get("by_outage")]
     if split:
         lines += ["", "With and without a branch out of service (the same decisions):", "", by_outage_table(split)]
+    shedding = [r for r in report["agents"] + report["baselines"] if r.get("shedding")]
+    if shedding:
+        first = shedding[0]["shedding"]
+        lines += [
+            "",
+            f"Load shedding against the {first['reference']}'s minimum (a decision sheds when it sheds more than "
+            f"{first['resolution_mw']} MW in all):",
+            "",
+            shedding_table(shedding),
+        ]
     ens = [b for b in report["baselines"] if "decisions_by_source" in b]
     if ens:
         e = ens[0]

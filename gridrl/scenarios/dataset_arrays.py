@@ -48,6 +48,7 @@ LABEL_FIELDS = {
         "gen_setpoint_mw": (np.float64, "n_gen"),
         "imbalance_mw": (np.float64, None),
         "solve_ms": (np.float64, None),
+        "shed_mw": (np.float64, "n_load"),
     },
 }
 #: fields of ``test["optimum"]``, as ``ACOptimum.solve_batch`` returns them
@@ -183,15 +184,14 @@ def make_optimum(problem: ControlProblem):
 
 def optimum_arrays(problem: ControlProblem, optimum, batch: SnapshotBatch, rows: np.ndarray) -> Arrays:
     """The AC-OPF optimum's labels of ``batch`` rows ``rows``: ``optimum.solve_batch`` on their
-    post-disturbance inputs and states, checked field by field (``OPTIMUM_FIELDS``)."""
-    n, n_gen = len(rows), problem.grid.n_gen
+    post-disturbance inputs and states, checked field by field (``label_fields``)."""
     out = optimum.solve_batch(batch.post_inputs().rows(rows), batch.post.rows(rows))
     fields: Arrays = {}
-    for key in OPTIMUM_FIELDS:
+    for (key,), (_, shape) in label_fields(problem, "optimum").items():
         if key not in out:
             raise ValueError(f"ACOptimum.solve_batch returned no {key!r} (fields: {sorted(out)})")
         value = np.asarray(out[key])
-        shape = (n, n_gen) if key == "gen_setpoint_mw" else (n,)
+        shape = (len(rows),) + shape
         if value.shape != shape:
             raise ValueError(f"ACOptimum.solve_batch {key!r} has shape {value.shape}, expected {shape}")
         fields[(key,)] = value.astype(bool if key == "feasible" else np.float64)

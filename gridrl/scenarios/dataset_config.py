@@ -18,7 +18,8 @@ from gridrl.scenarios.problem import ControlProblem
 # 2: setpoints clipped to unit limits, oracle labels honour them, angles referenced
 # 3: oracle labels on the test split only (the train split on request), the optional AC-OPF optimum,
 #    post and benchmark states warm-started (the same solutions to solver tolerance), meta["labels"]
-DATASET_VERSION = 3
+# 4: the optimum's label holds the demand it sheds at each load (shed_mw)
+DATASET_VERSION = 4
 #: the labels that only some rows get (the benchmark's are in every row)
 EXTRA_LABELS = ("oracle", "optimum")
 #: ``RedispatchOracle`` presets a dataset may label with (its class methods of those names)

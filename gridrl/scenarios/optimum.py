@@ -59,7 +59,7 @@ from scipy.sparse import csr_matrix
 from gridrl.errors import InputError
 from gridrl.grid.matpower import BS, BUS_TYPE, GS, REF_BUS_TYPE, VA, VG, branch_admittances
 from gridrl.powerflow import PowerFlowInputs, PowerFlowResult
-from gridrl.scenarios.problem import ControlProblem
+from gridrl.scenarios.problem import SHED_RANK_WEIGHT, ControlProblem
 
 
 class OptimumUnsupportedError(InputError):
@@ -123,7 +123,7 @@ class ACOptimum:
         freq_margin: float = 1e-4,
         limit_margin_mw: float = 1e-3,
         ipopt_options: dict | None = None,
-        shed_weight: float = 1000.0,
+        shed_weight: float = SHED_RANK_WEIGHT,
     ):
         try:
             import casadi as ca

@@ -48,6 +48,10 @@ def share_change(gen_p_mw: np.ndarray, delta_mw: np.ndarray, p_min_mw: np.ndarra
     return gen_p_mw + np.divide(step, total, out=np.zeros_like(total), where=total > 0)[:, None] * headroom
 
 
+#: MW of losses one MW of shed load counts as where feasible decisions are ranked (the AC optimum's objective, the
+#: validated ensemble's choice): far above any MW of losses a MW of shed could save, so the least shed comes first,
+#: then the least losses
+SHED_RANK_WEIGHT = 1000.0
 #: monitored-element x branch matrices up to this many entries are kept dense (``ControlProblem.monitored_flow_mw``)
 DENSE_MONITORED_ENTRIES = 20_000
 

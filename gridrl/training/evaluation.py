@@ -99,6 +99,7 @@ def evaluate_policy(
             "freq_dev_hz",
             "converged",
             "snapshot_index",
+            "shed_mw",
         )
     }
     done_rows = 0
@@ -127,6 +128,7 @@ def evaluate_policy(
             per["benchmark_loss_mw"].append(final["benchmark_loss_mw"][sl, 0].double().numpy())
             per["freq_dev_hz"].append(final["freq_dev_hz"][sl, 0].double().numpy())
             per["converged"].append(final["converged"][sl, 0].numpy())
+            per["shed_mw"].append(final["shed_mw"][sl, 0].double().numpy())
             per["snapshot_index"].append(rollout[..., 0]["snapshot_index"][sl, 0].numpy())
             done_rows += take
     per = {k: np.concatenate(v) for k, v in per.items()}
@@ -159,7 +161,8 @@ def reduction_share(loss: np.ndarray, bench_loss: np.ndarray, ref_loss: np.ndarr
 class References:
     """The test split's reference labels (N,) each: the benchmark's loss, the oracle's feasibility and loss,
     and the AC-OPF optimum's when the split stores them (else None). ``*_ok`` is False, and the loss NaN,
-    in the rows a label was not computed for; ``*_labelled`` says which those are."""
+    in the rows a label was not computed for; ``*_labelled`` says which those are; ``*_shed`` is the demand
+    each label sheds, summed over the loads (MW; NaN where unlabelled)."""
 
     bench_loss: np.ndarray
     oracle_ok: np.ndarray
@@ -168,6 +171,8 @@ class References:
     optimum_loss: np.ndarray | None
     oracle_labelled: np.ndarray | None = None
     optimum_labelled: np.ndarray | None = None
+    oracle_shed: np.ndarray | None = None
+    optimum_shed: np.ndarray | None = None
 
     @classmethod
     def of(cls, test) -> References | None:
@@ -185,6 +190,8 @@ class References:
             optimum_loss=test["optimum", "loss_mw"].numpy() if has_optimum else None,
             oracle_labelled=oracle_labelled,
             optimum_labelled=optimum_labelled,
+            oracle_shed=test["oracle", "shed_mw"].numpy().sum(axis=1),
+            optimum_shed=test["optimum", "shed_mw"].numpy().sum(axis=1) if has_optimum else None,
         )
 
     def subset(self, mask: np.ndarray) -> References:
