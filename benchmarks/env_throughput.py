@@ -11,12 +11,15 @@ Rows, per grid, all measured in the same run:
   * ``torchrl``: ``make_env(FrequencyControlEnv(...))`` at each batch, ``step_and_maybe_reset`` on the dataset
     (1 power flow per step and env) on ``--threads`` power-flow threads.
 Peers in the same run: one raw ``ac_pf`` call at a time (the ``bound`` of a row is its power flows per step at
-that rate, ``env / bound`` the share of it the env reaches), and the raw threaded sweep over the same injections as
-the env's (``ScenarioSweepCPP.compute`` alone, no result extraction, at the row's batch), which bounds a batched env
-from above. ``overhead ms/step`` is the env's time per step beyond its power flows at the sweep's rate. With
-``grid2op`` importable, its 118-bus example with lightsim2grid (one env, do-nothing and random re-dispatch steps)
-is timed too. The 1-minute load average is printed with every grid: timings taken beside other work are not
-the machine's.
+that rate, ``env / bound`` the share of it the env reaches), and the raw threaded sweep replaying the very
+injections the env's steps solved (``ScenarioSweepCPP`` inputs set, then ``compute`` alone, no result
+extraction, at the row's batch), which bounds a batched env from above. ``overhead ms/step`` is the env's time per
+step beyond its power flows at the sweep's rate. The ``torchrl floor`` row is the same TorchRL stack with its
+physics frozen (the base env's ``_step`` and ``_reset`` hand out copies of one step's and one reset's outputs): what
+``step_and_maybe_reset`` and the transforms cost by themselves, and so the most of the sweep's rate any physics
+could reach through them (``ceiling``). With ``grid2op`` importable, its 118-bus example with lightsim2grid (one
+env, do-nothing and random re-dispatch steps) is timed too. The 1-minute load average is printed with every grid:
+timings taken beside other work are not the machine's.
 """
 
 import argparse
@@ -43,15 +46,49 @@ def load_average() -> str:
     return f"{os.getloadavg()[0]:.2f}"
 
 
-def env_rate(env, batch: int, seconds: float) -> float:
+class RecordedSolves:
+    """The power-flow inputs of every ``engine.solve`` call while active (the env's steps), for the sweep peer."""
+
+    def __init__(self, engine):
+        self.engine, self.inputs, self._solve = engine, [], engine.solve
+
+    def __enter__(self):
+        def solve(inputs, *args, **kwargs):
+            self.inputs.append(inputs)
+            return self._solve(inputs, *args, **kwargs)
+
+        self.engine.solve = solve
+        return self
+
+    def __exit__(self, *exc):
+        del self.engine.solve  # the bound method again
+
+
+def env_rate(env, batch: int, seconds: float, record: RecordedSolves | None = None) -> float:
     td = env.reset()
     n_actions = env.base_env.n_actions
     steps, start = 0, time.perf_counter()
     while time.perf_counter() - start < seconds:
         td["action"] = torch.rand(td.batch_size + (n_actions,)) * 2 - 1
-        _, td = env.step_and_maybe_reset(td)
+        if record is None:
+            _, td = env.step_and_maybe_reset(td)
+        else:
+            with record:
+                _, td = env.step_and_maybe_reset(td)
         steps += max(batch, 1)
     return steps / (time.perf_counter() - start)
+
+
+def frozen_rate(base: FrequencyControlEnv, batch: int, seconds: float) -> float:
+    """Env steps/s of ``make_env(base)`` with ``base``'s physics frozen: its ``_step`` and ``_reset`` return copies
+    of one real step's and reset's outputs, so that only TorchRL's step, reset and transforms are timed."""
+    env = make_env(base)
+    td = env.reset()
+    td["action"] = torch.zeros(td.batch_size + (base.n_actions,))
+    step_out, reset_out = base._step(td.clone()), base._reset(None)
+    base._step = lambda tensordict: step_out.clone()
+    base._reset = lambda tensordict=None, **kwargs: reset_out.clone()
+    return env_rate(env, batch, seconds)
 
 
 def gym_rate(env: gymnasium.Env, seconds: float) -> float:
@@ -85,6 +122,29 @@ def raw_sweep_rate(problem, env: FrequencyControlEnv, seconds: float) -> float:
     while time.perf_counter() - start < seconds:
         sweep.compute(engine.v_init, engine.max_iter, engine.tol)
         count += env.n_envs
+    return count / (time.perf_counter() - start)
+
+
+def replayed_sweep_rate(problem, recorded: list, seconds: float) -> float:
+    """Power flows/s of the bare threaded sweep solving the recorded steps' injections again, in turn: each
+    step's loads, setpoints and HVDC set (rows without an outage, as the benchmark's dataset has none), then
+    ``compute`` from the env's start."""
+    engine = problem.engine
+    if any((inputs.branch_outage >= 0).any() for inputs in recorded):
+        raise ValueError("replayed_sweep_rate: the recorded steps carry outages, which the replay does not set")
+    engine.solve(recorded[0])
+    sweep = engine._sweeps[(recorded[0].batch_size, engine.chord)]
+    c = np.ascontiguousarray
+    count, k, start = 0, 0, time.perf_counter()
+    while time.perf_counter() - start < seconds:
+        inputs = recorded[k % len(recorded)]
+        sweep.modify_load_p(c(inputs.load_p_mw))
+        sweep.modify_load_q(c(inputs.load_q_mvar))
+        sweep.modify_gen_p(c(inputs.gen_p_mw))
+        sweep.modify_sgen_p(c(inputs.hvdc_p_mw))
+        sweep.compute(engine.v_init, engine.max_iter, engine.tol)
+        count += inputs.batch_size
+        k += 1
     return count / (time.perf_counter() - start)
 
 
@@ -170,9 +230,17 @@ def main() -> None:
             if batch > n:
                 continue
             base = FrequencyControlEnv(grid, dataset=train, batch_size=(batch,), problem=problem, seed=0)
-            rate = env_rate(make_env(base), batch, args.seconds)
-            sweep = raw_sweep_rate(problem, base, args.seconds)
+            record = RecordedSolves(problem.engine)
+            rate = env_rate(make_env(base), batch, args.seconds, record)
+            sweep = replayed_sweep_rate(problem, record.inputs, args.seconds)
             print(row(name, "torchrl (dataset)", batch, 1, rate, raw, sweep), flush=True)
+            floor = frozen_rate(base, batch, args.seconds)
+            ceiling = 1.0 / (1.0 + sweep / floor)  # physics at the sweep's rate plus the frozen stack's time
+            print(
+                f"| {name} | torchrl floor (frozen physics) | {batch} | 0 | {floor:,.0f} | | | | {sweep:,.0f} | "
+                f"ceiling {ceiling:.2f} | {1e3 / floor:.3f} |",
+                flush=True,
+            )
         print(f"{name}: load average (1 min) {load} before, {load_average()} after", flush=True)
     try:
         import grid2op  # noqa: F401

@@ -12,7 +12,10 @@ chunk_size: 250
 n_workers: 1
 ensemble_validation: all            # all | ranked (EnsembleDecider's validation)
 ensemble_fallback: oracle_optimum   # oracle | oracle_optimum | benchmark (EnsembleDecider's fallback)
-splits:                             # name -> the scenario settings it changes (the overlay's scenario: keys)
+splits:                             # name -> the scenario settings it changes (the overlay's scenario: keys), or
+                                    #   gens_out: generator rows (1-based) out of service in every snapshot, their
+                                    #   plants kept in the agents' layout ("largest_in_receiving_area": the largest
+                                    #   unit of the first infeed's area whose outage leaves a feasible dispatch)
   loads_80_85: {load_scale: [0.8, 0.85]}
   loads_85_90: {load_scale: [0.85, 0.9]}
   loads_110_115: {load_scale: [1.1, 1.15]}
@@ -20,6 +23,7 @@ splits:                             # name -> the scenario settings it changes (
   outages: {line_outage_probability: 0.3}
   hvdc_70: {hvdc_scale: 0.7}
   hvdc_120: {hvdc_scale: 1.2}
+  unit_out: {gens_out: largest_in_receiving_area}
 
 hydra:
   searchpath:             # the bundled grid overlays ship inside the package

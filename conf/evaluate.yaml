@@ -10,6 +10,10 @@ policy_dtype: float32     # float16: save (and evaluate) the policies with float
 save_policies: true       # false: a second split's report, whose policies are the first report's
 figures: true             # false: tables only, no Figs. 4-7 or training curves (a second split's report)
 torch_threads: 1          # decision times are reported for one thread, as in training
+# +grid=<name> (and its overrides, e.g. ++grid.out_of_service.gens=[29] ++grid.out_of_service.keep_plants=true):
+#   a changed grid of the agents' layout to decide on, whose test split `dataset` holds (the drift study's unit_out)
 hydra:
+  searchpath:             # the bundled grid overlays ship inside the package
+    - pkg://gridrl.conf
   run:
     dir: outputs/evaluate/${now:%Y-%m-%d_%H-%M-%S}   # Hydra's job log; the report goes to `out`

@@ -6,7 +6,7 @@ from pathlib import Path
 import hydra
 import torch
 from hydra.utils import to_absolute_path
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 
 from gridrl.errors import exit_on_input_error
 from gridrl.report.drift import drift_splits, drift_study
@@ -31,12 +31,13 @@ def main(cfg: DictConfig) -> None:
     drift_study(
         grid_from_cfg(cfg.grid),
         to_absolute_path(str(cfg.report)),
-        drift_splits(cfg.splits),
+        drift_splits(OmegaConf.to_container(cfg.splits, resolve=True)),
         config,
         to_absolute_path(str(cfg.data_dir)),
         out,
         ensemble_validation=str(cfg.ensemble_validation),
         ensemble_fallback=str(cfg.ensemble_fallback),
+        grid_config=OmegaConf.to_container(cfg.grid, resolve=True),
     )
     print((out / "README.md").read_text())
 

@@ -11,6 +11,7 @@ from omegaconf import DictConfig
 
 from gridrl.errors import exit_on_input_error
 from gridrl.report import make_report
+from gridrl.training.config import grid_from_cfg
 
 
 @hydra.main(version_base=None, config_path="../conf", config_name="evaluate")
@@ -30,6 +31,7 @@ def main(cfg: DictConfig) -> None:
         policy_dtype=str(cfg.policy_dtype),
         save_policies=bool(cfg.save_policies),
         figures=bool(cfg.figures),
+        grid=grid_from_cfg(cfg.grid) if cfg.get("grid") else None,
         command="python recipes/evaluate.py " + " ".join(sys.argv[1:]),
     )
     print((out / "report.md").read_text())

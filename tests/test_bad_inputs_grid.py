@@ -269,6 +269,12 @@ BAD_INPUTS = [
         r"out_of_service\.gens\[0\]: expected an integer >= 1, got 0",
     ),
     (
+        "out-of-service keep_plants not a flag",
+        overlay(_set("out_of_service", {"gens": [3], "keep_plants": "yes"})),
+        GridConfigError,
+        r"out_of_service\.keep_plants must be true or false, got 'yes'",
+    ),
+    (
         "out-of-service unknown key",
         overlay(_set("out_of_service", {"lines": [[2, 3]]})),
         GridConfigError,

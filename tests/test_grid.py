@@ -366,3 +366,29 @@ def test_grid_arrays_follow_case_row_order(tmp_path):
     np.testing.assert_array_equal(g.bus_row([8, 1]), [int(np.flatnonzero(c.bus[pb, BUS_I] == b)[0]) for b in (8, 1)])
     with pytest.raises(KeyError, match="unknown bus number 99"):
         g.bus_row([99])
+
+
+def test_out_of_service_unit_keeps_its_plant_only_when_asked():
+    """A unit taken out removes its plant from the action layout, unless ``keep_plants``: then the plant stays,
+    with no reserve (eq. 18 moves it by nothing), and the grid keeps the observation and action sizes of the
+    case as it was, while its fingerprint changes (a changed grid)."""
+    from gridrl.envs.frequency_env import apply_redispatch, observation_size
+    from gridrl.scenarios.dataset import grid_fingerprint
+    from gridrl.scenarios.problem import ControlProblem
+
+    base = build_grid(_base39(), DATA / "t39.yaml")
+    dropped = build_grid(_base39(out_of_service={"gens": [3]}), DATA / "t39.yaml")
+    kept = build_grid(_base39(out_of_service={"gens": [3], "keep_plants": True}), DATA / "t39.yaml")
+    assert dropped.n_plant == base.n_plant - 1 and kept.n_plant == base.n_plant
+    assert kept.plant_names == base.plant_names and observation_size(kept) == observation_size(base)
+    plant = int(kept.plant_of_gen[2])
+    assert not kept.gen_in_service[2] and kept.gen_p_max_mw[2] == 0.0 and list(kept.plants[plant]) == [2]
+    problem = ControlProblem(kept)
+    assert grid_fingerprint(problem) != grid_fingerprint(ControlProblem(base))
+    setpoint = problem.nominal.gen_p_mw[None]
+    action = np.zeros((1, kept.n_plant))
+    action[0, plant] = 1.0  # all of the plant's up-reserve: it has none
+    moved, _ = apply_redispatch(
+        problem, action, setpoint, problem.nominal.load_p_mw[None], np.zeros((1, kept.n_load)), mode="reserve_share"
+    )
+    assert np.array_equal(moved, setpoint)

@@ -135,6 +135,8 @@ class EnsembleDecider:
             first is validated alone and executed if feasible, else the others are validated as with
             ``"all"``; one power flow instead of five where agents are mostly right, on a grid whose power
             flow costs milliseconds). Either way only an AC-validated feasible action is executed.
+        policy_fingerprint: the grid fingerprint the policies must carry (default: ``problem``'s grid's); another
+            grid's, for agents deciding on a changed grid of their layout (``make_report(grid=)``: a unit out).
     """
 
     def __init__(
@@ -146,6 +148,7 @@ class EnsembleDecider:
         oracle: RedispatchOracle | None = None,
         validation_threads: int | None = None,
         validation: str = "all",
+        policy_fingerprint: str | None = None,
     ):
         if fallback not in FALLBACKS:
             raise ValueError(f"fallback must be one of {list(FALLBACKS)}, got {fallback!r}")
@@ -167,7 +170,7 @@ class EnsembleDecider:
 
             self.optimum = ACOptimum(problem)
         self.n_actions = self.grid.n_plant + len(self.grid.controllable_loads)
-        self._check_policies()
+        self._check_policies(policy_fingerprint)
         self._projection_of = _shared_projections(self.policies)
         # one batched forward pass for all, where they share their projection (or have none) and an architecture
         shared = self._projection_of[0]
@@ -197,12 +200,12 @@ class EnsembleDecider:
             times.append(1e3 * (time.perf_counter() - start))
         return 1 if min(times) < THREADED_PF_MS else cores
 
-    def _check_policies(self) -> None:
-        """Refuse, at construction, a policy made for another grid or layout (``CheckpointMismatchError``)."""
+    def _check_policies(self, fingerprint: str | None) -> None:
+        """Refuse, at construction, a policy made for another grid (``fingerprint``: the one they must carry,
+        None for the problem's) or layout (``CheckpointMismatchError``)."""
         g, n_obs, n_act = self.grid, observation_size(self.grid), self.n_actions
         target = f"grid {g.name!r}"
         ours = f"observation size {n_obs}, {n_act} actions"
-        fingerprint = None
         for i, policy in enumerate(self.policies):
             meta = getattr(policy, "meta", None)
             if isinstance(meta, Mapping) and meta.get("fingerprint") is not None:

@@ -211,9 +211,10 @@ def is_safe_agent(meta: dict) -> bool:
 
 
 def policy_from_state(
-    state: dict, path: Path, problem: ControlProblem | None = None
+    state: dict, path: Path, problem: ControlProblem | None = None, fingerprint: str | None = None
 ) -> tuple[DeterministicPolicy, dict]:
-    """The deterministic policy in a ``read_policy_file`` content; see ``load_policy``."""
+    """The deterministic policy in a ``read_policy_file`` content; see ``load_policy``. ``fingerprint``: the grid
+    fingerprint it must carry (default: ``problem``'s grid's; another grid's for a changed grid of its layout)."""
     try:
         meta, algo = dict(state["meta"]), state["config"]["algo"]
         actor_state = state["actor"]
@@ -224,7 +225,7 @@ def policy_from_state(
         check_layout(
             path,
             meta,
-            grid_fingerprint(problem),
+            grid_fingerprint(problem) if fingerprint is None else fingerprint,
             observation_size(grid),
             grid.n_plant + len(grid.controllable_loads),
             target=f"grid {grid.name!r}",

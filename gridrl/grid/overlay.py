@@ -149,6 +149,8 @@ def _build_grid(
     case_path = _resolve_case(where, data.get("case"), overlay_path)
     case = read_matpower(case_path)  # checks the numbers, bus numbers and types, the single reference bus
     buses = BusIndex.of(where, case_path, case)
+    # out_of_service.keep_plants: the plants of the case as it was, a taken-out unit's plant kept in the layout
+    plant_gen_on = build.generator_buses(case_path, case, buses)[1] if spec.out_keep_plants else None
     case = build.with_outages(where, spec, case, BranchIndex.of(buses, case))
     bus_area = build.bus_areas(spec.areas, case, buses)
     areas = np.unique(bus_area)
@@ -159,7 +161,9 @@ def _build_grid(
     build.check_ratings(where, spec.limit_rule, monitored, case)
     gen_bus_rows, gen_on = build.generator_buses(case_path, case, buses)
     case = build.with_dispatch(where, spec.gen_p_mw, case, gen_on)
-    plants, plant_names = build.plants(where, spec.plants, len(case.gen), gen_bus_rows, gen_on, buses.numbers)
+    plants, plant_names = build.plants(
+        where, spec.plants, len(case.gen), gen_bus_rows, gen_on if plant_gen_on is None else plant_gen_on, buses.numbers
+    )
     gen_droop = build.gen_droop_pu(where, spec.droop_pu, len(case.gen), case_path)
     load_bus = build.load_buses(case)
     hvdc = build.hvdc_infeeds(spec.hvdc, buses)

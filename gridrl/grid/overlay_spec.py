@@ -39,7 +39,7 @@ _LIMIT_KEYS = {"rule", "margin_mw", "scale"}
 _CONTROLLABLE_KEYS = {"buses", "max_shed_fraction"}
 _SCENARIO_KEYS = {"load_scale", "monopole_probability", "line_outage_probability", "outage_candidates", "hvdc_scale"}
 _MONITORED_KEYS = {"ties", "flowgates"}
-_OUT_OF_SERVICE_KEYS = {"branches", "gens"}
+_OUT_OF_SERVICE_KEYS = {"branches", "gens", "keep_plants"}
 _FLOWGATE_KEYS = {"name", "into_area", "branches"}
 
 
@@ -76,7 +76,9 @@ class OverlaySpec:
     ``into_area`` or ``branches``. ``areas``: ``"case"`` / None or a mapping area -> bus list; ``plants``:
     ``"per_bus"`` / None or a mapping name -> generator rows (1-based). ``controllable_buses``: ``"all"``,
     ``"none"`` / None or a bus list. ``out_branches`` / ``out_gens``: branches (as written) and generator rows
-    (1-based) taken out of service in the case before anything is built on it (``out_of_service:``).
+    (1-based) taken out of service in the case before anything is built on it (``out_of_service:``);
+    ``out_keep_plants``: the plants are formed as in the case as it was, so that a plant whose units are out
+    stays in the action layout with no reserve (the layout of the grid before the change).
     """
 
     frequency_hz: float
@@ -95,6 +97,7 @@ class OverlaySpec:
     plants: Any
     out_branches: list = field(default_factory=list)
     out_gens: list = field(default_factory=list)
+    out_keep_plants: bool = False
 
 
 def read_overlay(where: str, data: Mapping[str, Any]) -> OverlaySpec:
@@ -137,9 +140,15 @@ def read_overlay(where: str, data: Mapping[str, Any]) -> OverlaySpec:
         as_number(where, f"out_of_service.gens[{k}]", v, integer=True, low=1)
         for k, v in enumerate(as_list(where, "out_of_service.gens", out.get("gens")))
     ]
+    keep_plants = out.get("keep_plants", False)
+    if not isinstance(keep_plants, bool):
+        raise GridConfigError(
+            f"{where}: out_of_service.keep_plants must be true or false, got {short_repr(keep_plants)}"
+        )
     return OverlaySpec(
         out_branches=as_list(where, "out_of_service.branches", out.get("branches")),
         out_gens=out_gens,
+        out_keep_plants=keep_plants,
         frequency_hz=frequency_hz,
         droop_pu=droop_pu,
         gen_p_mw=gen_p_mw,

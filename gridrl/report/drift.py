@@ -4,8 +4,10 @@ their rating), each split evaluated like the report's own (``make_report``), the
 figure against load level.
 
 A split is the grid with its ``scenario`` changed (``DriftSplit.changes``: ``load_scale``,
-``line_outage_probability``, ``hvdc_scale``); its snapshots, oracle and optimum labels come from ``make_dataset``
-with the same settings, which is what ``DriftSplit.make_dataset_command`` prints.
+``line_outage_probability``, ``hvdc_scale``), or the grid itself changed (``gens_out``: generator rows out of service
+in every snapshot, their plants kept in the agents' layout with no reserve: the overlay's ``out_of_service`` with
+``keep_plants``); its snapshots, oracle and optimum labels come from ``make_dataset`` with the same settings, which
+is what ``DriftSplit.make_dataset_command`` prints.
 """
 
 from __future__ import annotations
@@ -19,16 +21,21 @@ from pathlib import Path
 import numpy as np
 
 from gridrl.errors import InputError
-from gridrl.grid import Grid
+from gridrl.grid import Grid, build_grid
 from gridrl.report.evaluation import FALLBACK_LABELS
 from gridrl.report.paper import make_report
 from gridrl.report.tables import scenario_sentence
 from gridrl.scenarios.dataset import DatasetConfig, grid_fingerprint
-from gridrl.scenarios.problem import ControlProblem
+from gridrl.scenarios.problem import ControlProblem, InfeasibleDispatchError
 from gridrl.training.splits import cached_split
 
 #: the scenario keys a split may change, and how each is written in a make_dataset override
 SCENARIO_KEYS = ("load_scale", "line_outage_probability", "hvdc_scale")
+#: the grid change a split may make: generator rows (1-based) out of service, or this rule choosing one
+GRID_KEYS = ("gens_out",)
+#: ``gens_out``'s rule: the largest in-service unit (by Pmax) of the first HVDC infeed's receiving area whose
+#: outage leaves a feasible nominal dispatch
+LARGEST_RECEIVING = "largest_in_receiving_area"
 DRIFT_FIGURE = "drift_load_level.png"
 
 
@@ -39,12 +46,20 @@ class DriftSplit:
     name: str
     changes: dict
 
-    def grid(self, grid: Grid) -> Grid:
-        """``grid`` with this split's scenario."""
-        unknown = sorted(set(self.changes) - set(SCENARIO_KEYS))
+    @property
+    def gens_out(self) -> list[int]:
+        """The generator rows (1-based) this split takes out of service (none for a scenario change)."""
+        return [int(x) for x in self.changes.get("gens_out", [])]
+
+    def grid(self, grid: Grid, overlay: dict | None = None) -> Grid:
+        """``grid`` with this split's scenario, or rebuilt from its ``overlay`` mapping with the split's units out
+        of service (their plants kept)."""
+        unknown = sorted(set(self.changes) - set(SCENARIO_KEYS) - set(GRID_KEYS))
         if unknown:
-            raise InputError(f"drift split {self.name!r}: unknown scenario keys {unknown}; expected {SCENARIO_KEYS}")
-        values = dict(self.changes)
+            raise InputError(
+                f"drift split {self.name!r}: unknown scenario keys {unknown}; expected {SCENARIO_KEYS} or {GRID_KEYS}"
+            )
+        values = {k: v for k, v in self.changes.items() if k in SCENARIO_KEYS}
         if "load_scale" in values:
             low, high = (float(x) for x in values.pop("load_scale"))
             if not 0 < low <= high:
@@ -54,23 +69,71 @@ class DriftSplit:
             raise InputError(f"drift split {self.name!r}: line_outage_probability must lie in [0, 1]")
         if float(values.get("hvdc_scale", 1.0)) <= 0:
             raise InputError(f"drift split {self.name!r}: hvdc_scale must be positive")
+        if "gens_out" in self.changes:
+            gens = self.changes["gens_out"]
+            if overlay is None:
+                raise InputError(f"drift split {self.name!r}: gens_out needs the grid's overlay (grid_config=)")
+            if gens == LARGEST_RECEIVING:
+                raise InputError(f"drift split {self.name!r}: gens_out {gens!r} is a rule: resolve() the split first")
+            if not (isinstance(gens, list) and gens and all(isinstance(x, int) and x >= 1 for x in gens)):
+                raise InputError(
+                    f"drift split {self.name!r}: gens_out must be {LARGEST_RECEIVING!r} or a list of generator "
+                    f"rows (1-based), got {gens!r}"
+                )
+            grid = build_grid(units_out(overlay, self.gens_out), overlay_path=grid.overlay_path)
         return dataclasses.replace(grid, scenario=dataclasses.replace(grid.scenario, **values))
 
+    def resolve(self, grid: Grid, overlay: dict | None) -> DriftSplit:
+        """This split with ``gens_out``'s rule replaced by the generator row it picks (``LARGEST_RECEIVING``)."""
+        if self.changes.get("gens_out") != LARGEST_RECEIVING:
+            return self
+        if overlay is None:
+            raise InputError(f"drift split {self.name!r}: gens_out needs the grid's overlay (grid_config=)")
+        area = grid.bus_area[grid.hvdc[0].bus]
+        units = np.flatnonzero(grid.gen_in_service & (grid.bus_area[grid.gen_bus] == area))
+        for row in units[np.argsort(-grid.gen_p_max_mw[units], kind="stable")]:
+            try:
+                ControlProblem(build_grid(units_out(overlay, [int(row) + 1]), overlay_path=grid.overlay_path))
+            except InfeasibleDispatchError:
+                continue
+            return DriftSplit(self.name, {**self.changes, "gens_out": [int(row) + 1]})
+        raise InputError(f"drift split {self.name!r}: no unit of area {area} can go out with a feasible dispatch")
+
+    def overrides(self) -> str:
+        """The split's settings as Hydra overrides of a ``grid`` config."""
+        parts = []
+        for k, v in self.changes.items():
+            if k == "load_scale":
+                parts.append(f"grid.scenario.{k}=[{','.join(f'{x:g}' for x in v)}]")
+            elif k == "gens_out":
+                rows = ",".join(str(x) for x in self.gens_out)
+                parts.append(f"'++grid.out_of_service.gens=[{rows}]' ++grid.out_of_service.keep_plants=true")
+            else:
+                parts.append(f"grid.scenario.{k}={v:g}")
+        return " ".join(parts)
+
     def make_dataset_command(self, grid_name: str, config: DatasetConfig, out_dir: str) -> str:
-        overrides = " ".join(
-            f"grid.scenario.{k}=[{','.join(f'{x:g}' for x in v)}]" if k == "load_scale" else f"grid.scenario.{k}={v:g}"
-            for k, v in self.changes.items()
-        )
         return (
             f"python recipes/make_dataset.py grid={grid_name} n_snapshots={config.n_snapshots} "
             f"test_size={config.test_size} seed={config.seed} chunk_size={config.chunk_size} "
-            f"oracle_preset={config.oracle_preset} optimum={str(config.optimum).lower()} {overrides} out_dir={out_dir}"
+            f"oracle_preset={config.oracle_preset} optimum={str(config.optimum).lower()} {self.overrides()} "
+            f"out_dir={out_dir}"
         )
 
 
-def split_dataset(grid: Grid, split: DriftSplit, config: DatasetConfig, out_dir: Path) -> dict:
+def units_out(overlay: dict, rows: list[int]) -> dict:
+    """An overlay mapping with generator ``rows`` (1-based) out of service besides its own, plants kept."""
+    data = dict(overlay)
+    out = dict(data.get("out_of_service") or {})
+    out["gens"] = sorted({*[int(x) for x in out.get("gens") or []], *rows})
+    out["keep_plants"] = True
+    data["out_of_service"] = out
+    return data
+
+
+def split_dataset(grid: Grid, split: DriftSplit, config: DatasetConfig, out_dir: Path, overlay: dict | None) -> dict:
     """The split's dataset in ``out_dir`` (made where missing or made by other settings); its meta."""
-    drifted = split.grid(grid)
+    drifted = split.grid(grid, overlay)
     _, _, meta = cached_split(drifted, out_dir, config, grid_fingerprint(ControlProblem(drifted)))
     return meta
 
@@ -178,10 +241,13 @@ def drift_study(
     out_dir: str | Path,
     ensemble_validation: str = "all",
     ensemble_fallback: str = "oracle",
+    grid_config: dict | None = None,
 ) -> list[dict]:
     """Evaluate ``report_dir``'s agents (and its validated ensemble) on each split (made in ``data_dir`` where
     missing) into ``out_dir/<split>/``; write ``out_dir/README.md`` (the table, the commands) and the load-level
-    figure; returns the table's rows, the report's own test split first."""
+    figure; returns the table's rows, the report's own test split first. A study already in ``out_dir`` keeps
+    the rows of the splits not run now (one split can be added or run again alone). ``grid_config``: ``grid``'s
+    overlay mapping, which a split taking units out (``gens_out``) rebuilds the grid from."""
     report_dir, out_dir, data_dir = Path(report_dir), Path(out_dir), Path(data_dir)
     own = report_dir / "report.json"
     if not own.is_file():
@@ -189,20 +255,21 @@ def drift_study(
     names = [s.name for s in splits]
     if len(set(names)) != len(names):
         raise InputError(f"drift splits: names repeat in {names}")
+    splits = [split.resolve(grid, grid_config) for split in splits]
     for split in splits:  # every split's settings checked before any work
-        split.grid(grid)
+        split.grid(grid, grid_config)
     own_report = json.loads(own.read_text())
-    rows = [summary_row("trained distribution (the report's split)", own_report)]
-    points = [(1.0, rows[0])]
-    commands = []
+    run = {}  # split name -> its row, made now
     for split in splits:
         dataset = data_dir / f"{grid.name}_drift_{split.name}"
-        meta = split_dataset(grid, split, config, dataset)
+        meta = split_dataset(grid, split, config, dataset, grid_config)
         report_out = out_dir / split.name
+        changed = split.grid(grid, grid_config) if split.gens_out else None  # the agents decide on a changed grid
         command = (
             f"python recipes/evaluate.py runs=[{_shown(report_dir)}] out={_shown(report_out)} "
             f"dataset={_shown(dataset)} ensemble_validation={ensemble_validation} "
             f"ensemble_fallback={ensemble_fallback} save_policies=false figures=false"
+            + (f" +grid={grid.name} {split.overrides()}" if changed is not None else "")
         )
         report = make_report(
             [report_dir],
@@ -213,12 +280,24 @@ def drift_study(
             ensemble_validation=ensemble_validation,
             ensemble_fallback=ensemble_fallback,
             command=command,
+            grid=changed,
         )
-        rows.append(summary_row(split.name, report))
-        commands += [split.make_dataset_command(grid.name, config, _shown(dataset)), command]
+        row = summary_row(split.name, report)
+        if changed is not None:
+            row["sampled"] += (
+                f" Generator row(s) {split.gens_out} out of service in every snapshot (the plant kept in the agents' "
+                "layout, with no reserve)."
+            )
         low, high = meta["scenario"]["load_scale"]
-        if set(split.changes) == {"load_scale"}:
-            points.append(((low + high) / 2, rows[-1]))
+        row["load_level"] = (low + high) / 2 if set(split.changes) == {"load_scale"} else None
+        row["commands"] = [split.make_dataset_command(grid.name, config, _shown(dataset)), command]
+        run[split.name] = row
+    # a study already in out_dir keeps the rows of the splits not run now, in its order, the new ones after
+    earlier = json.loads((out_dir / "drift.json").read_text())[1:] if (out_dir / "drift.json").is_file() else []
+    kept = [run.pop(r["split"], r) for r in earlier]
+    rows = [summary_row("trained distribution (the report's split)", own_report), *kept, *run.values()]
+    points = [(1.0, rows[0])] + [(r["load_level"], r) for r in rows[1:] if r.get("load_level") is not None]
+    commands = [c for r in rows[1:] for c in r.get("commands", [])]
     out_dir.mkdir(parents=True, exist_ok=True)
     figure = len(points) > 1
     if figure:
@@ -244,7 +323,7 @@ def drift_study(
 
 
 def drift_splits(spec) -> list[DriftSplit]:
-    """``DriftSplit``s of a mapping name -> scenario changes (the recipe's ``splits``)."""
+    """``DriftSplit``s of a mapping name -> scenario changes (the recipe's ``splits``, as plain containers)."""
     return [DriftSplit(str(name), {str(k): v for k, v in dict(changes).items()}) for name, changes in spec.items()]
 
 

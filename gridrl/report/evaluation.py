@@ -72,12 +72,14 @@ def evaluate_agent(
     observations: torch.Tensor | None,
     half: bool,
     split_id: str,
+    fingerprint: str | None = None,
 ) -> AgentEvaluation:
     """Evaluate ``run``'s policy on ``test`` (``split_fingerprint``: ``split_id``) with the run's own env settings;
     with ``half``, its float16 weights, and the row says how their decisions (on ``observations``) and outcomes
-    differ from the float32 policy's."""
+    differ from the float32 policy's. ``fingerprint``: the grid fingerprint the policy must carry (None: the
+    problem's grid's; the policies' own grid's where ``problem`` is a changed grid of their layout)."""
     grid, path, state = problem.grid, run.path, run.state
-    policy, meta = policy_from_state(state, path, problem)
+    policy, meta = policy_from_state(state, path, problem, fingerprint)
     record = training_record(run)
     trained = record["result"]
     label = f"{meta['algo']} seed {meta['seed']}"
@@ -86,7 +88,7 @@ def evaluate_agent(
     if half:
         meta16 = {**state["meta"], "weights_dtype": "float16"}
         state = {**state, "actor": half_weights(state["actor"]), "meta": meta16}
-        full, policy = policy, policy_from_state(state, path, problem)[0]
+        full, policy = policy, policy_from_state(state, path, problem, fingerprint)[0]
         full_solved = evaluate_policy(PlainActor(full), grid, problem, test, env_cfg)["per_snapshot"]["solved"]
     ev = evaluate_policy(PlainActor(policy), grid, problem, test, env_cfg)
     snap = ev.pop("per_snapshot")
@@ -123,7 +125,7 @@ def evaluate_agent(
         **by_outage(test, ref, snap["solved"], snap["loss_mw"]),
         **by_shedding(problem, ref, snap["solved"], snap["shed_mw"]),
     }
-    pure = before_greedy(run, record, problem, test, ref, env_cfg, split_id)
+    pure = before_greedy(run, record, problem, test, ref, env_cfg, split_id, fingerprint)
     if pure is not None:
         row["before_greedy"] = pure
         record = {**record, "before_greedy": {"split": split_id, "row": pure}}
@@ -131,7 +133,14 @@ def evaluate_agent(
 
 
 def before_greedy(
-    run: RunFile, record: dict, problem: ControlProblem, test, ref: References, env_cfg, split_id: str
+    run: RunFile,
+    record: dict,
+    problem: ControlProblem,
+    test,
+    ref: References,
+    env_cfg,
+    split_id: str,
+    fingerprint: str | None = None,
 ) -> dict | None:
     """The ``before_greedy`` figures of ``run``: its policy as its training left it before the greedy step
     (``policy_before_greedy.pt``, float32) on the same split, so that pure SSAC stands beside the improved
@@ -142,7 +151,8 @@ def before_greedy(
         kept = record.get("before_greedy")
         return dict(kept["row"]) if kept and kept.get("split") == split_id else None
     _, state = read_policy_file(path)
-    ev = evaluate_policy(PlainActor(policy_from_state(state, path, problem)[0]), problem.grid, problem, test, env_cfg)
+    policy = policy_from_state(state, path, problem, fingerprint)[0]
+    ev = evaluate_policy(PlainActor(policy), problem.grid, problem, test, env_cfg)
     snap = ev.pop("per_snapshot")
     return {
         "success_rate": ev["success_rate"],
@@ -287,10 +297,19 @@ FALLBACK_LABELS = {"oracle": "oracle", "oracle_optimum": "oracle, then AC optimu
 
 
 def evaluate_ensemble(
-    problem: ControlProblem, policies, test, ref: References, validation: str, fallback: str = "oracle"
+    problem: ControlProblem,
+    policies,
+    test,
+    ref: References,
+    validation: str,
+    fallback: str = "oracle",
+    policy_fingerprint: str | None = None,
 ) -> EnsembleEvaluation:
-    """The ``EnsembleDecider`` of ``policies`` (``fallback``, ``validation`` mode) deciding every test snapshot."""
-    decider = EnsembleDecider(problem, policies, fallback=fallback, validation=validation)
+    """The ``EnsembleDecider`` of ``policies`` (``fallback``, ``validation`` mode, ``policy_fingerprint``)
+    deciding every test snapshot."""
+    decider = EnsembleDecider(
+        problem, policies, fallback=fallback, validation=validation, policy_fingerprint=policy_fingerprint
+    )
     n = test.batch_size[0]
     solved, counts, freq_ok, loss, shed, totals, sources = [], [], [], [], [], [], {}
     for i in range(n):

@@ -19,6 +19,7 @@ from gridrl.deploy import is_safe_agent
 from gridrl.deploy.decider import FALLBACKS, VALIDATION_MODES
 from gridrl.deploy.environment import policy_grid
 from gridrl.errors import InputError
+from gridrl.grid import Grid
 from gridrl.report.evaluation import (
     References,
     adopt_report_figures,
@@ -100,6 +101,7 @@ def make_report(
     ensemble_validation: str = "all",
     figures: bool = True,
     ensemble_fallback: str = "oracle",
+    grid: Grid | None = None,
 ) -> dict:
     """Evaluate every run under ``run_paths`` (``find_runs``: training runs or saved policies) on its test split
     and write the report into ``out_dir``.
@@ -115,6 +117,10 @@ def make_report(
     ``ensemble_fallback``: its ``EnsembleDecider(fallback=)`` (``"oracle"``, ``"oracle_optimum"``, ``"benchmark"``).
     ``figures=False``: the tables alone, without Figs. 4-7 and the training curves (a second split's report,
     whose training records are the first report's).
+    ``grid``: evaluate on this grid instead of the one the agents were trained on: a changed grid of their layout
+    (a unit or branch permanently out, ``out_of_service`` with ``keep_plants``), whose test split ``dataset_path``
+    holds; the agents must fit its observation and actions and carry their own grid's fingerprint, and the report
+    names both grids (``trained_on``).
     """
     if policy_dtype not in ("float32", "float16"):
         raise InputError(f"policy_dtype: expected 'float32' or 'float16', got {policy_dtype!r}")
@@ -128,7 +134,13 @@ def make_report(
     cfg: DictConfig = OmegaConf.create(runs[0].state["config"])
     # the recorded case file, or the bundled grid of that name where it has moved (another clone of the
     # repository), checked against the policy file's grid fingerprint
-    grid = policy_grid(runs[0].state, runs[0].path)
+    trained = policy_grid(runs[0].state, runs[0].path)
+    made_for = None  # the agents' grid fingerprint where they decide on a changed grid
+    if grid is not None:
+        if dataset_path is None:
+            raise InputError(f"grid {grid.name!r}: a changed grid needs its own test split (dataset=)")
+        made_for = str(runs[0].state["meta"]["fingerprint"])
+    grid = trained if grid is None else grid
     problem = ControlProblem(grid, freq_tolerance_hz=float(cfg.env.freq_tolerance_hz))
     test, scenario = _test_split(cfg, grid, problem, dataset_path, max_snapshots)
     n = test.batch_size[0]
@@ -141,7 +153,7 @@ def make_report(
 
     observations = snapshot_observations(problem, test[: min(n, 64)]) if half else None
     split_id = split_fingerprint(test)  # what the figures kept in the policy files were measured on
-    evaluations = [evaluate_agent(run, problem, test, ref, observations, half, split_id) for run in runs]
+    evaluations = [evaluate_agent(run, problem, test, ref, observations, half, split_id, made_for) for run in runs]
     agents = [e.row for e in evaluations]
     per = {e.row["label"]: e.per_snapshot for e in evaluations}
     safe = [e for e in evaluations if is_safe_agent(e.state["meta"])]
@@ -156,7 +168,7 @@ def make_report(
     counts[oracle_label] = oracle_counts
     if ensemble and safe:
         validated = evaluate_ensemble(
-            problem, [e.policy for e in safe], test, ref, ensemble_validation, ensemble_fallback
+            problem, [e.policy for e in safe], test, ref, ensemble_validation, ensemble_fallback, made_for
         )
         counts["Validated ensemble"] = validated.overflow_counts
         baselines.append(validated.row)
@@ -175,6 +187,7 @@ def make_report(
         agent["path"] = _relative_to_cwd(agent["path"])
     report = {
         "grid": grid.name,
+        **({"trained_on": {"grid": trained.name, "fingerprint": made_for}} if made_for else {}),
         "test_snapshots": n,
         "scenario": scenario,
         "freq_tolerance_hz": problem.freq_tolerance_hz,

@@ -164,7 +164,13 @@ def report_markdown(report: dict, counts: dict) -> str:
         f"{report['test_snapshots']} held-out test snapshots; success = converged, no monitored element above "
         f"its limit and |delta f| <= {report['freq_tolerance_hz']} Hz. Decision times on {report['hardware']}"
         + (f", power flows by {report['powerflow_algorithm']}." if report.get("powerflow_algorithm") else ".")
-        + (f" {scenario_sentence(report.get('scenario'))}" if report.get("scenario") else ""),
+        + (f" {scenario_sentence(report.get('scenario'))}" if report.get("scenario") else "")
+        + (
+            f" The agents were trained on grid {report['trained_on']['grid']!r} and decide here, unchanged, on this "
+            "changed grid of their layout."
+            if report.get("trained_on")
+            else ""
+        ),
         "",
         "## Table II: testing results",
         "",
