@@ -99,24 +99,28 @@ class DriftSplit:
             return DriftSplit(self.name, {**self.changes, "gens_out": [int(row) + 1]})
         raise InputError(f"drift split {self.name!r}: no unit of area {area} can go out with a feasible dispatch")
 
-    def overrides(self) -> str:
-        """The split's settings as Hydra overrides of a ``grid`` config."""
+    def overrides(self, overlay: dict | None = None) -> str:
+        """The split's settings as Hydra overrides of a ``grid`` config (``overlay``: the grid's, whose own units
+        out the split's add to)."""
         parts = []
         for k, v in self.changes.items():
             if k == "load_scale":
                 parts.append(f"grid.scenario.{k}=[{','.join(f'{x:g}' for x in v)}]")
             elif k == "gens_out":
-                rows = ",".join(str(x) for x in self.gens_out)
+                gens = units_out(overlay or {}, self.gens_out)["out_of_service"]["gens"]
+                rows = ",".join(str(x) for x in gens)
                 parts.append(f"'++grid.out_of_service.gens=[{rows}]' ++grid.out_of_service.keep_plants=true")
             else:
                 parts.append(f"grid.scenario.{k}={v:g}")
         return " ".join(parts)
 
-    def make_dataset_command(self, grid_name: str, config: DatasetConfig, out_dir: str) -> str:
+    def make_dataset_command(
+        self, grid_name: str, config: DatasetConfig, out_dir: str, overlay: dict | None = None
+    ) -> str:
         return (
             f"python recipes/make_dataset.py grid={grid_name} n_snapshots={config.n_snapshots} "
             f"test_size={config.test_size} seed={config.seed} chunk_size={config.chunk_size} "
-            f"oracle_preset={config.oracle_preset} optimum={str(config.optimum).lower()} {self.overrides()} "
+            f"oracle_preset={config.oracle_preset} optimum={str(config.optimum).lower()} {self.overrides(overlay)} "
             f"out_dir={out_dir}"
         )
 
@@ -269,7 +273,7 @@ def drift_study(
             f"python recipes/evaluate.py runs=[{_shown(report_dir)}] out={_shown(report_out)} "
             f"dataset={_shown(dataset)} ensemble_validation={ensemble_validation} "
             f"ensemble_fallback={ensemble_fallback} save_policies=false figures=false"
-            + (f" +grid={grid.name} {split.overrides()}" if changed is not None else "")
+            + (f" +grid={grid.name} {split.overrides(grid_config)}" if changed is not None else "")
         )
         report = make_report(
             [report_dir],
@@ -290,7 +294,7 @@ def drift_study(
             )
         low, high = meta["scenario"]["load_scale"]
         row["load_level"] = (low + high) / 2 if set(split.changes) == {"load_scale"} else None
-        row["commands"] = [split.make_dataset_command(grid.name, config, _shown(dataset)), command]
+        row["commands"] = [split.make_dataset_command(grid.name, config, _shown(dataset), grid_config), command]
         run[split.name] = row
     # a study already in out_dir keeps the rows of the splits not run now, in its order, the new ones after
     earlier = json.loads((out_dir / "drift.json").read_text())[1:] if (out_dir / "drift.json").is_file() else []
