@@ -5,7 +5,6 @@ gymnasium env passes Stable-Baselines3's ``check_env``."""
 from __future__ import annotations
 
 import json
-import math
 from pathlib import Path
 
 import gymnasium
@@ -13,6 +12,7 @@ import numpy as np
 import pytest
 import torch
 from omegaconf import OmegaConf
+from scipy.stats import binom
 
 import gridrl  # noqa: F401  (registers the gymnasium id)
 from gridrl.deploy import load_policy
@@ -23,6 +23,8 @@ from gridrl.training.evaluation import evaluate_policy
 RESULTS = Path(__file__).resolve().parents[1] / "docs" / "results"
 SHIPPED = sorted(RESULTS.glob("**/policies/*.pt"))
 N_SNAPSHOTS = 50
+#: one-sided tail probability of a normal variable three standard deviations below its mean
+THREE_SIGMA_TAIL = 0.00135
 
 
 def test_envs_default_to_trainings_action_mode():
@@ -56,9 +58,11 @@ def test_shipped_policy_in_a_default_gym_env(policy_file):
         solved += bool(info["solved"])
         obs, _ = env.reset()
     expected = _report_success(policy_file)
-    # fresh snapshots of the training distribution: the report's rate within three binomial standard errors
-    slack = 3.0 * math.sqrt(max(expected * (1.0 - expected), 1e-12) / N_SNAPSHOTS)
-    assert solved / N_SNAPSHOTS >= expected - slack, f"{solved} of {N_SNAPSHOTS} solved, report {expected}"
+    # fresh snapshots of the training distribution: no fewer solved than the report's rate makes plausible, at the
+    # one-sided three-sigma level, from the exact binomial tail (the normal approximation is far too narrow for
+    # rates near 1: at 99.6 % it refuses 48 of 50, which such an agent scores 1.8 % of the time)
+    tail = binom.cdf(solved, N_SNAPSHOTS, expected)
+    assert tail >= THREE_SIGMA_TAIL, f"{solved} of {N_SNAPSHOTS} solved, report {expected} (tail {tail:.2g})"
 
 
 @pytest.fixture(scope="module")
