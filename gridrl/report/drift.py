@@ -135,9 +135,9 @@ def units_out(overlay: dict, rows: list[int]) -> dict:
     return data
 
 
-def split_dataset(grid: Grid, split: DriftSplit, config: DatasetConfig, out_dir: Path, overlay: dict | None) -> dict:
-    """The split's dataset in ``out_dir`` (made where missing or made by other settings); its meta."""
-    drifted = split.grid(grid, overlay)
+def split_dataset(drifted: Grid, config: DatasetConfig, out_dir: Path) -> dict:
+    """The dataset of a split's grid (``DriftSplit.grid``) in ``out_dir`` (made where missing or made by other
+    settings); its meta."""
     _, _, meta = cached_split(drifted, out_dir, config, grid_fingerprint(ControlProblem(drifted)))
     return meta
 
@@ -260,15 +260,14 @@ def drift_study(
     if len(set(names)) != len(names):
         raise InputError(f"drift splits: names repeat in {names}")
     splits = [split.resolve(grid, grid_config) for split in splits]
-    for split in splits:  # every split's settings checked before any work
-        split.grid(grid, grid_config)
+    drifted = {split.name: split.grid(grid, grid_config) for split in splits}  # every split checked before any work
     own_report = json.loads(own.read_text())
     run = {}  # split name -> its row, made now
     for split in splits:
         dataset = data_dir / f"{grid.name}_drift_{split.name}"
-        meta = split_dataset(grid, split, config, dataset, grid_config)
+        meta = split_dataset(drifted[split.name], config, dataset)
         report_out = out_dir / split.name
-        changed = split.grid(grid, grid_config) if split.gens_out else None  # the agents decide on a changed grid
+        changed = drifted[split.name] if split.gens_out else None  # the agents decide on a changed grid
         command = (
             f"python recipes/evaluate.py runs=[{_shown(report_dir)}] out={_shown(report_out)} "
             f"dataset={_shown(dataset)} ensemble_validation={ensemble_validation} "
