@@ -1,7 +1,7 @@
 # case4661's default greedy step: on the DC model (greedy=none turns it off), with wider margins than activsg2000's
 # (at 0.95 x the limits a round that kept every validation snapshot overflowed 3 of 1,000 test snapshots), in short
-# rounds that may go on through up to 5 rounds in a row losing validation snapshots (never kept), and without the
-# cost critic (weighed in at 4-64 it lost 0.2-26 % of the validation snapshots)
+# rounds that go on through every round even when rounds in a row lose validation snapshots (those are never kept),
+# and without the cost critic (weighed in at 4-64 it lost 0.2-26 % of the validation snapshots)
 defaults:
   - dc
   - _self_
@@ -9,6 +9,6 @@ updates: 3000
 checks: 30
 validation: 1000
 cost_weight: 0.0
-patience: 5
+patience: 30           # rounds in a row that may solve fewer validation snapshots before the course ends
 dc_margin: 0.9
 dc_freq_margin: 0.8
