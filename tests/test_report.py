@@ -5,11 +5,12 @@ import json
 import numpy as np
 
 from gridrl.report import make_report
+from gridrl.training.evaluation import evaluate_policy
 from gridrl.training.loop import train
 from tests.conftest import train_cfg
 
 
-def test_report_for_two_seeds_and_plain_sac(tmp_path):
+def test_report_for_two_seeds_and_plain_sac(tmp_path, monkeypatch):
     # the oracle as the reference (no optimum labels): the fallback the ensemble executes is then the reference's
     common = [
         "collector.total_frames=512",
@@ -75,7 +76,16 @@ def test_report_for_two_seeds_and_plain_sac(tmp_path):
     import torch
 
     out16 = tmp_path / "report16"
+    from gridrl.report import evaluation
+
+    evaluated = []  # the float32 policies are not evaluated again: their runs' own final evaluation is this split's
+    monkeypatch.setattr(
+        evaluation,
+        "evaluate_policy",
+        lambda policy, *a, **k: evaluated.append(policy) or evaluate_policy(policy, *a, **k),
+    )
     data16 = make_report([runs], out16, command="pytest", policy_dtype="float16")
+    assert len(evaluated) == 4  # each agent's float16 policy, and ssac seed 2's before its greedy step
     assert data16["policy_dtype"] == "float16"
     for name in ("ssac_seed1", "ssac_seed2"):
         saved16 = torch.load(out16 / "policies" / f"{name}.pt", weights_only=True)

@@ -93,6 +93,7 @@ class RowOutputs:
         self.vector_block = slice(loading, loading + start)
         self.overflow = slice(self.vector_block.stop, self.vector_block.stop + n_mon)
         self.production_cost = reward.c_sys == "production_cost_per_h"
+        self.sheds = len(g.controllable_loads) > 0
         # the observation's primary response and frequency, and the info scalars (frequency, imbalance, losses,
         # shed, production cost), written into the block as (1, k) pieces
         self.obs_scalars = np.zeros((1, 2))
@@ -123,7 +124,8 @@ class RowOutputs:
         obs_scalars, info_scalars = self.obs_scalars, self.info_scalars
         obs_scalars[0, 0], obs_scalars[0, 1] = primary, freq
         info_scalars[0, 0], info_scalars[0, 1], info_scalars[0, 2] = freq, primary, res.loss_mw
-        info_scalars[0, 3] = shed_mw.sum(axis=1)[0]  # as the TorchRL env sums its rows
+        # as the TorchRL env sums its rows (zeros where no load can be shed)
+        info_scalars[0, 3] = shed_mw.sum(axis=1)[0] if self.sheds else 0.0
         if self.production_cost:
             info_scalars[0, 4] = production_cost_per_h(self.grid, res.gen_p_mw)[0]
         block = self.block
@@ -227,6 +229,8 @@ class SingleSnapshotEnv:
         self.cursor = base._cursor
         self.stored = base._snapshots
         self.has_post = self.stored is not None and ("post", "bus_vm_pu") in self.stored
+        # the stored post-disturbance fields in STORED_FIELDS order (``_draw_stored`` slices one row of each)
+        self.post = [self.stored["post", f] for f in STORED_FIELDS] if self.has_post else None
 
     def reseed(self) -> None:
         """Restart the dataset cursor, as ``FrequencyControlEnv.set_seed`` restarts its own."""
@@ -241,7 +245,7 @@ class SingleSnapshotEnv:
             i = self.cursor % n_data
             self.cursor = (self.cursor + 1) % n_data
         else:
-            i = int(base._rng.integers(0, n_data, size=1)[0])
+            i = int(base._rng.integers(0, n_data))  # the same draw as one of size 1, from the same stream
         row.setpoint_mw[0] = snap["gen_setpoint_mw"][i]
         row.load_p_mw[0] = snap["load_p_mw"][i]
         row.load_q_mvar[0] = snap["load_q_mvar"][i]
@@ -250,23 +254,25 @@ class SingleSnapshotEnv:
         row.shed_mw[:] = 0.0
         if not self.has_post:
             return None
-        post = {f: snap["post", f][i : i + 1] for f in STORED_FIELDS}
+        vm, va, p_inj, q_inj, p_from, q_from, p_to, gen_p, gen_q, loss, primary, freq, converged = (
+            field[i : i + 1] for field in self.post
+        )
         # the stored state as result_from_arrays reads it (float64): the flows for the monitored flows' sums,
         # the rest is cast exactly where the outputs copy it
         return RowResult(
-            post["bus_vm_pu"],
-            post["bus_va_deg"],
-            post["bus_p_inj_mw"],
-            post["bus_q_inj_mvar"],
-            post["branch_p_from_mw"].astype(np.float64),
-            post["branch_q_from_mvar"],
-            post["branch_p_to_mw"].astype(np.float64),
-            post["gen_p_mw"].astype(np.float64),
-            post["gen_q_mvar"],
-            float(post["loss_mw"][0]),
-            float(post["primary_response_mw"][0]),
-            float(post["freq_dev_hz"][0]),
-            bool(post["converged"][0]),
+            vm,
+            va,
+            p_inj,
+            q_inj,
+            p_from.astype(np.float64),
+            q_from,
+            p_to.astype(np.float64),
+            gen_p.astype(np.float64),
+            gen_q,
+            float(loss[0]),
+            float(primary[0]),
+            float(freq[0]),
+            bool(converged[0]),
         )
 
     def reset(self) -> tuple[np.ndarray, dict]:

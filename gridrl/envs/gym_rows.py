@@ -277,12 +277,13 @@ class RowSampler:
         if sc.line_outage_probability > 0:
             if self.candidates is None:
                 self.candidates = outage_candidates(sampler.problem)
-            has = rng.random(1) < sc.line_outage_probability
-            pick = rng.integers(0, len(self.candidates), size=1)
-            outage = int(self.candidates[pick[0]]) if has[0] else -1
+            # scalar draws: the same numbers as draws of size 1, from the same stream
+            has = rng.random() < sc.line_outage_probability
+            pick = int(rng.integers(0, len(self.candidates)))
+            outage = int(self.candidates[pick]) if has else -1
         row.branch_outage[0] = outage
-        blocked = int(rng.integers(0, len(g.hvdc), size=1)[0])
-        monopole = bool(rng.random(1)[0] < sc.monopole_probability)
+        blocked = int(rng.integers(0, len(g.hvdc)))
+        monopole = rng.random() < sc.monopole_probability
         poles = int(self.hvdc_poles[blocked])
         blocked_poles = 1 if monopole and poles > 1 else poles
         pre = PowerFlowInputs(row.load_p_mw, row.load_q_mvar, self.gen_p_mw, self.pre_hvdc_p_mw, row.branch_outage)

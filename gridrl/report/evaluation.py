@@ -4,6 +4,7 @@ stored benchmark, oracle and AC-OPF optimum labels (``baseline_rows``) and the v
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 
 import numpy as np
@@ -16,7 +17,7 @@ from gridrl.powerflow import PowerFlowResult
 from gridrl.report.runs import RunFile, baseline_identity, lagrange_trace, training_record
 from gridrl.scenarios.dataset import stored_result
 from gridrl.scenarios.problem import ControlProblem
-from gridrl.training.checkpoint import POLICY_BEFORE_GREEDY_FILE
+from gridrl.training.checkpoint import POLICY_BEFORE_GREEDY_FILE, POLICY_FILE
 from gridrl.training.config import exploration_name
 from gridrl.training.evaluation import References, call_times_ms, evaluate_policy, reduction_share  # noqa: F401
 
@@ -89,7 +90,9 @@ def evaluate_agent(
         meta16 = {**state["meta"], "weights_dtype": "float16"}
         state = {**state, "actor": half_weights(state["actor"]), "meta": meta16}
         full, policy = policy, policy_from_state(state, path, problem, fingerprint)[0]
-        full_solved = evaluate_policy(PlainActor(full), grid, problem, test, env_cfg)["per_snapshot"]["solved"]
+        full_solved = own_final_outcomes(run, split_id) if fingerprint is None else None  # on its own grid only
+        if full_solved is None:
+            full_solved = evaluate_policy(PlainActor(full), grid, problem, test, env_cfg)["per_snapshot"]["solved"]
     ev = evaluate_policy(PlainActor(policy), grid, problem, test, env_cfg)
     snap = ev.pop("per_snapshot")
     if half:
@@ -130,6 +133,21 @@ def evaluate_agent(
         row["before_greedy"] = pure
         record = {**record, "before_greedy": {"split": split_id, "row": pure}}
     return AgentEvaluation(row=row, per_snapshot=snap, policy=policy, state=state, record=record)
+
+
+def own_final_outcomes(run: RunFile, split_id: str) -> np.ndarray | None:
+    """Which snapshots the run's own final evaluation of its float32 policy solved (``eval_per_snapshot.npz``),
+    where that policy is the one evaluated here and was measured on this very split (``result.json``'s
+    ``test_split`` is ``split_id``); None otherwise (a saved policy file, another split, a run from before runs
+    recorded their split)."""
+    folder = run.run
+    result, outcomes = folder / "result.json", folder / "eval_per_snapshot.npz"
+    if run.path != folder / POLICY_FILE or not (result.is_file() and outcomes.is_file()):
+        return None
+    if json.loads(result.read_text()).get("test_split") != split_id:
+        return None
+    with np.load(outcomes) as saved:
+        return saved["solved"]
 
 
 def before_greedy(

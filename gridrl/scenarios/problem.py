@@ -89,6 +89,8 @@ class ControlProblem:
             self._mon_from, self._mon_to = self._mon_from.toarray(), self._mon_to.toarray()
         self.is_tie = np.array([m.kind == "tie" for m in grid.monitored])
         self.tie_branch = np.array([m.branches[0] if m.kind == "tie" else -1 for m in grid.monitored])
+        self._tie_rows = np.flatnonzero(self.is_tie)  # the ties' rows and branches, for monitored_flow_mw
+        self._tie_branches = self.tie_branch[self._tie_rows]
         self.nominal = self._nominal_state()
         self.limit_mw = self._limits()
 
@@ -144,12 +146,11 @@ class ControlProblem:
     # ------------------------------------------------------------ measurements
     def monitored_flow_mw(self, result: PowerFlowResult) -> np.ndarray:
         """(B, n_monitored): ties max(|P_from|, |P_to|); flowgates the signed sum of sending-end flows."""
-        fg = (self._mon_from @ result.branch_p_from_mw.T + self._mon_to @ result.branch_p_to_mw.T).T
-        if not self.is_tie.any():
-            return fg
-        b = self.tie_branch[self.is_tie]
-        tie = np.maximum(np.abs(result.branch_p_from_mw[:, b]), np.abs(result.branch_p_to_mw[:, b]))
-        fg[:, self.is_tie] = tie
+        p_from, p_to = result.branch_p_from_mw, result.branch_p_to_mw
+        fg = (self._mon_from @ p_from.T + self._mon_to @ p_to.T).T
+        if len(self._tie_rows):
+            b = self._tie_branches
+            fg[:, self._tie_rows] = np.maximum(np.abs(p_from[:, b]), np.abs(p_to[:, b]))
         return fg
 
     def loading(self, result: PowerFlowResult) -> np.ndarray:

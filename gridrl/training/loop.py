@@ -16,6 +16,7 @@ from omegaconf import DictConfig
 from tqdm.auto import tqdm
 
 from gridrl.envs.features import ActionConsequences
+from gridrl.scenarios.dataset import split_fingerprint
 from gridrl.training.builders import WorkerEnvFactory, make_collector
 from gridrl.training.checkpoint import (
     CHECKPOINT,
@@ -177,6 +178,7 @@ def finish(cfg, run_dir: Path, setup: Setup, progress: Progress, start: float) -
         init_from=progress.init,
         greedy=progress.greedy,
         train_seconds=progress.history[-1]["seconds"] if progress.history else time.perf_counter() - start,
+        test_split=split_fingerprint(setup.test),  # the split eval_per_snapshot.npz was measured on
     )
     np.savez(run_dir / "eval_per_snapshot.npz", **final.pop("per_snapshot"))
     save_policy(run_dir / POLICY_FILE, policy, setup.meta, setup.config)
