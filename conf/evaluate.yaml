@@ -10,6 +10,8 @@ policy_dtype: float32     # float16: save (and evaluate) the policies with float
 save_policies: true       # false: a second split's report, whose policies are the first report's
 figures: true             # false: tables only, no Figs. 4-7 or training curves (a second split's report)
 torch_threads: 1          # decision times are reported for one thread, as in training
+pf_threads: 1             # OS threads of the power flows that evaluate the agents on the test split (2: both cores
+                          #   of a 2-core machine on a large grid; the ensemble's decisions keep their own threads)
 # +grid=<name> (and its overrides, e.g. ++grid.out_of_service.gens=[29] ++grid.out_of_service.keep_plants=true):
 #   a changed grid of the agents' layout to decide on, whose test split `dataset` holds (the drift study's unit_out)
 hydra:

@@ -32,6 +32,7 @@ def main(cfg: DictConfig) -> None:
         save_policies=bool(cfg.save_policies),
         figures=bool(cfg.figures),
         grid=grid_from_cfg(cfg.grid) if cfg.get("grid") else None,
+        pf_threads=int(cfg.pf_threads),
         command="python recipes/evaluate.py " + " ".join(sys.argv[1:]),
     )
     print((out / "report.md").read_text())

@@ -105,7 +105,8 @@ def test_report_for_two_seeds_and_plain_sac(tmp_path, monkeypatch):
     assert ensemble16.policies[0].meta["weights_dtype"] == "float16"
     # the report made again from its folder alone (the run folders gone): the same rows, training figures and
     # curves (the records its policy files keep), and the pure policy's figures, measured on this very split
-    shipped = make_report([out], tmp_path / "shipped", command="pytest", save_policies=False)
+    # (its agents evaluated on two power-flow threads: the same figures)
+    shipped = make_report([out], tmp_path / "shipped", command="pytest", save_policies=False, pf_threads=2)
     rows = {a["label"]: a for a in data["agents"]}
     assert [a["label"] for a in shipped["agents"]] == ["sac seed 1", "ssac seed 1", "ssac seed 2"]
     for agent in shipped["agents"]:
@@ -176,6 +177,8 @@ def test_report_for_two_seeds_and_plain_sac(tmp_path, monkeypatch):
 
     with pytest.raises(InputError, match="ensemble_validation.*'some'"):
         make_report([runs], tmp_path / "never", command="pytest", ensemble_validation="some")
+    with pytest.raises(InputError, match="pf_threads.*0"):
+        make_report([runs], tmp_path / "never", command="pytest", pf_threads=0)
     assert not (tmp_path / "never").exists()
     with pytest.raises(FileNotFoundError, match="no policy.pt in it or below it and no saved policies"):
         make_report([tmp_path / "shipped"], tmp_path / "never", command="pytest")

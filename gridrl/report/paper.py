@@ -102,6 +102,7 @@ def make_report(
     figures: bool = True,
     ensemble_fallback: str = "oracle",
     grid: Grid | None = None,
+    pf_threads: int = 1,
 ) -> dict:
     """Evaluate every run under ``run_paths`` (``find_runs``: training runs or saved policies) on its test split
     and write the report into ``out_dir``.
@@ -121,7 +122,11 @@ def make_report(
     (a unit or branch permanently out, ``out_of_service`` with ``keep_plants``), whose test split ``dataset_path``
     holds; the agents must fit its observation and actions and carry their own grid's fingerprint, and the report
     names both grids (``trained_on``).
+    ``pf_threads``: the OS threads of the batched power flows that evaluate the agents (not the validated
+    ensemble's, whose decisions are timed as deployed).
     """
+    if int(pf_threads) < 1:
+        raise InputError(f"pf_threads: expected a positive number of threads, got {pf_threads!r}")
     if policy_dtype not in ("float32", "float16"):
         raise InputError(f"policy_dtype: expected 'float32' or 'float16', got {policy_dtype!r}")
     if ensemble_fallback not in FALLBACKS:
@@ -141,7 +146,7 @@ def make_report(
             raise InputError(f"grid {grid.name!r}: a changed grid needs its own test split (dataset=)")
         made_for = str(runs[0].state["meta"]["fingerprint"])
     grid = trained if grid is None else grid
-    problem = ControlProblem(grid, freq_tolerance_hz=float(cfg.env.freq_tolerance_hz))
+    problem = ControlProblem(grid, n_threads=int(pf_threads), freq_tolerance_hz=float(cfg.env.freq_tolerance_hz))
     test, scenario = _test_split(cfg, grid, problem, dataset_path, max_snapshots)
     n = test.batch_size[0]
     ref = References.of(test)
@@ -167,6 +172,7 @@ def make_report(
     oracle_label, oracle_counts = labelled_overflow_counts(test)
     counts[oracle_label] = oracle_counts
     if ensemble and safe:
+        problem.engine.n_threads = 1  # the ensemble decides one snapshot at a time, validating on its own threads
         validated = evaluate_ensemble(
             problem, [e.policy for e in safe], test, ref, ensemble_validation, ensemble_fallback, made_for
         )
