@@ -102,7 +102,6 @@ def test_greedy_improvement_kept_when_validated_undone_when_not_and_never_repeat
     # the DC model in place of the reward critics: its objective rises, the validation losses fall
     result = train(_cfg(tmp_path, *small, "greedy=dc", *rounds, "greedy.updates=40"), on_dc)
     greedy = result["greedy"]
-    print(greedy)
     assert greedy["objective"] == "dc" and greedy["updates"] >= 40 and greedy["updates_kept"] > 0
     assert greedy["objective_after"] > greedy["objective_before"]
     assert greedy["validation_loss_mw_after"] < greedy["validation_loss_mw_before"]
@@ -171,3 +170,53 @@ def test_greedy_course_prefers_the_round_that_solves_more():
     for success, loss_mw in [(0.85, 965.8), (0.995, 856.2), (0.995, 870.0)]:
         c.judge(2, success, loss_mw, policy)
     assert c.best_success == 0.995 and c.best_loss_mw == 856.2 and c.kept == 4
+
+
+def test_greedy_start_is_the_kept_actor_that_solves_most_then_at_the_lowest_losses():
+    """``choose_start`` judges every kept actor and the final one on the validation check and leaves the policy
+    at the best: the most snapshots solved, then the lowest losses (a late collapse is not where the step starts)."""
+    from omegaconf import OmegaConf
+
+    from gridrl.training.greedy import choose_start, keep_start
+    from gridrl.training.run_state import Progress
+
+    policy = torch.nn.Linear(1, 1)
+    figures = {1.0: (0.9, 800.0), 2.0: (1.0, 790.0), 3.0: (1.0, 780.0), 4.0: (0.0, 0.0)}  # weight -> (solved, MW)
+    cfg = OmegaConf.create({"greedy": {"objective": "dc", "starts_every": 2}})
+    progress = Progress()
+    for frames, weight in ((100, 1.0), (200, 2.0), (300, 3.0), (400, 9.0), (500, 4.0)):
+        with torch.no_grad():
+            policy.weight.fill_(weight)
+        progress.frames = frames
+        progress.history.append({"frames": frames})
+        keep_start(cfg, policy, progress)  # kept at the 2nd and 4th evaluation
+    assert [kept["frames"] for kept in progress.starts] == [200, 400]
+    with torch.no_grad():
+        policy.weight.fill_(3.0)  # the final actor
+    figures[9.0] = (1.0, 785.0)
+    start = choose_start(policy, progress.starts, 500, lambda: figures[policy.weight.item()])
+    assert [c["frames"] for c in start["candidates"]] == [200, 400, 500]
+    assert start["frames"] == 500 and start["validation_loss_mw"] == 780.0 and policy.weight.item() == 3.0
+    with torch.no_grad():
+        policy.weight.fill_(4.0)  # a collapsed final actor: the step starts from the one kept at 400 env steps
+    start = choose_start(policy, progress.starts, 500, lambda: figures[policy.weight.item()])
+    assert start["frames"] == 400 and policy.weight.item() == 9.0
+
+
+def test_a_run_keeps_its_greedy_starts_in_the_checkpoint_and_starts_from_the_best(tmp_path):
+    """``greedy.starts_every=1``: the evaluated actor is kept at every periodic evaluation (in the checkpoint, for a
+    resumed run), and the greedy step says which of them and the final actor it started from."""
+    overrides = ("seed=3", "collector.total_frames=512", "eval.every_frames=256", "exploration=none", "greedy=dc")
+    rounds = ("greedy.validation=50", "greedy.checks=2", "greedy.updates=20", "greedy.starts_every=1")
+    result = train(_cfg(tmp_path, *overrides, *rounds), tmp_path / "run")
+    start = result["greedy"]["start"]
+    assert [c["frames"] for c in start["candidates"]] == [256, 512, 512]
+    best = max(start["candidates"], key=lambda c: (c["validation_success_rate"], -c["validation_loss_mw"]))
+    assert (
+        start["validation_success_rate"]
+        == best["validation_success_rate"]
+        == result["greedy"]["validation_success_rate"]
+    )
+    assert start["validation_loss_mw"] == best["validation_loss_mw"] == result["greedy"]["validation_loss_mw_before"]
+    kept = read_checkpoint(tmp_path / "run" / "checkpoint.pt")["progress"]["starts"]
+    assert [k["frames"] for k in kept] == [256, 512] and not any(k.endswith(".basis") for k in kept[0]["actor"])

@@ -11,4 +11,5 @@ validation: 1000
 cost_weight: 0.0
 patience: 30           # rounds in a row that may solve fewer validation snapshots before the course ends
 dc_margin: 0.9
+starts_every: 5        # the step starts from the best of the actors kept every 5 evaluations and the final one
 dc_freq_margin: 0.8

@@ -15,3 +15,6 @@ patience: 0           # without retries (cost_weight 0, plain SAC): rounds in a 
 dc_margin: 0.95       # dc, critics_dc: x each monitored element's limit
 dc_freq_margin: 0.8   # dc, critics_dc: x env.freq_tolerance_hz (null: no frequency term)
 dc_penalty: 100.0     # dc, critics_dc: weight of the loading and frequency penalty
+starts_every: 0       # > 0: the evaluated actor is also kept at every this-many-th periodic evaluation, and the step
+                      #   starts from the kept or final actor that solves the most validation snapshots, then at the
+                      #   lowest losses (0: from the final actor)

@@ -141,14 +141,51 @@ class GreedyCourse:
         return False
 
 
-def greedy_improvement(cfg: DictConfig, setup, model=None) -> dict:
+def keep_start(cfg: DictConfig, policy: torch.nn.Module, progress) -> None:
+    """``greedy.starts_every`` k > 0: at every k-th periodic evaluation, a copy of the evaluated ``policy`` (less
+    its fixed observation projection) into ``progress.starts``, for the greedy step to start from."""
+    every = int(cfg.greedy.get("starts_every") or 0)
+    if greedy_enabled(cfg) and every > 0 and len(progress.history) % every == 0:
+        progress.starts.append({"frames": progress.frames, "actor": _without_projection(policy.state_dict())})
+
+
+def _without_projection(state: dict) -> dict:
+    """An actor's state dict less its ``ObservationProjection``'s entries (the same for the whole run)."""
+    prefix = next((k[: -len("basis")] for k in state if k.endswith(".basis")), None)
+    return {k: v.detach().clone() for k, v in state.items() if prefix is None or not k.startswith(prefix)}
+
+
+def choose_start(policy: torch.nn.Module, starts: list[dict], frames: int, check) -> dict:
+    """Load into ``policy`` the kept actor (``starts``, from ``keep_start``) or the final one (at ``frames`` env
+    steps) that solves the most validation snapshots (``check``), then at the lowest mean losses; returns the
+    chosen one's figures and every candidate's."""
+    final = copy.deepcopy(policy.state_dict())
+    candidates = [(int(kept["frames"]), {**final, **kept["actor"]}) for kept in starts] + [(int(frames), final)]
+    judged = []
+    for at, state in candidates:
+        policy.load_state_dict(state)
+        success, loss_mw = check()
+        judged.append({"frames": at, "validation_success_rate": success, "validation_loss_mw": loss_mw})
+    best = max(
+        range(len(judged)), key=lambda i: (judged[i]["validation_success_rate"], -judged[i]["validation_loss_mw"])
+    )
+    policy.load_state_dict(candidates[best][1])
+    print(
+        f"greedy start: the actor at {judged[best]['frames']} env steps of {len(judged)} judged, validation "
+        f"{judged[best]['validation_success_rate']:.4f} solved, {judged[best]['validation_loss_mw']:.2f} MW"
+    )
+    return {**judged[best], "candidates": judged}
+
+
+def greedy_improvement(cfg: DictConfig, setup, model=None, starts: list | None = None, frames: int = 0) -> dict:
     """Deterministic improvement of the evaluated policy on the final critics: Adam steps on ``greedy_objective``
     over replay batches, ``greedy.updates`` in all, in ``greedy.checks`` rounds, each checked on a validation split
     (``validation_split``) and kept or undone by ``GreedyCourse``. SSAC weighs its cost critic in by
     ``greedy.cost_weight`` and retries up to ``greedy.retries`` times; plain SAC keeps its own objective (weight
     0). ``model`` (``greedy_model``) adds the DC model's term; with ``greedy.objective=dc`` it stands in for the
     reward critics. ``updates`` counts every step taken, undone ones included; ``updates_kept`` those in the
-    returned policy."""
+    returned policy. ``starts`` (``keep_start``'s, with the final actor at ``frames`` env steps): the step starts
+    from the best of them on the validation split (``choose_start``)."""
     g, learner = cfg.greedy, setup.learner
     n = int(g.updates)
     if len(setup.buffer) < int(cfg.optim.batch_size):
@@ -174,10 +211,14 @@ def greedy_improvement(cfg: DictConfig, setup, model=None) -> dict:
     for p in params:
         p.requires_grad_(True)
     optim = torch.optim.Adam(params, lr=float(g.lr))
+    chosen = choose_start(policy, starts, frames, check) if starts else None
     probe = setup.buffer.sample()
     with torch.no_grad():
         objective_before = -float(objective(probe, weight))
-    success_before, loss_before = check()
+    if chosen is None:
+        success_before, loss_before = check()
+    else:
+        success_before, loss_before = chosen["validation_success_rate"], chosen["validation_loss_mw"]
     course = GreedyCourse(
         total_updates=n,
         rounds=int(g.checks),
@@ -225,4 +266,5 @@ def greedy_improvement(cfg: DictConfig, setup, model=None) -> dict:
         "validation_success_rate": success_before,
         "validation_loss_mw_before": loss_before,
         "validation_loss_mw_after": course.best_loss_mw,
+        **({"start": chosen} if chosen is not None else {}),
     }

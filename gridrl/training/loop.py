@@ -29,7 +29,7 @@ from gridrl.training.checkpoint import (
 from gridrl.training.config import annealed_lr, complete_config, exploration_name, validate_config
 from gridrl.training.evaluation import References, decision_time_ms, evaluate_policy, hardware
 from gridrl.training.exploration import ScreenedExploration
-from gridrl.training.greedy import greedy_enabled, greedy_improvement, greedy_model
+from gridrl.training.greedy import greedy_enabled, greedy_improvement, greedy_model, keep_start
 from gridrl.training.imitation import attach_demonstrations, warm_start
 from gridrl.training.init_from import start_from_policy
 from gridrl.training.learner import Learner, make_learner  # noqa: F401  (re-exported)
@@ -115,6 +115,7 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
             next_eval += every
             row = evaluation_row(cfg, setup, progress.frames, progress.train_cost, last, time.perf_counter() - start)
             progress.history.append(row)
+            keep_start(cfg, setup.learner.policy, progress)
             log.write(row)
             bar.set_postfix(success=f"{row['eval_success_rate']:.3f}", lam=f"{row['lagrange']:.3f}")
             checkpoint(run_dir, setup, progress, collector)
@@ -124,7 +125,7 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
     bar.close()
     if greedy_enabled(cfg) and progress.greedy is None:
         save_policy(run_dir / POLICY_BEFORE_GREEDY_FILE, setup.learner.policy, setup.meta, setup.config)
-        progress.greedy = greedy_improvement(cfg, setup, model)
+        progress.greedy = greedy_improvement(cfg, setup, model, progress.starts, progress.frames)
         checkpoint(run_dir, setup, progress, collector)
     collector.shutdown()
     log.close()
