@@ -23,6 +23,7 @@ from gridrl.objectives.sac_lagrangian import SACLagrangianLoss
 from gridrl.training.builders import DC_STATE_KEYS, after_projection
 from gridrl.training.config import ConfigError
 from gridrl.training.evaluation import evaluate_policy
+from gridrl.training.policy_file import projection_prefix
 from gridrl.training.splits import validation_split
 
 
@@ -151,7 +152,7 @@ def keep_start(cfg: DictConfig, policy: torch.nn.Module, progress) -> None:
 
 def _without_projection(state: dict) -> dict:
     """An actor's state dict less its ``ObservationProjection``'s entries (the same for the whole run)."""
-    prefix = next((k[: -len("basis")] for k in state if k.endswith(".basis")), None)
+    prefix = projection_prefix(state)
     return {k: v.detach().clone() for k, v in state.items() if prefix is None or not k.startswith(prefix)}
 
 

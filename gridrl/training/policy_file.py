@@ -26,13 +26,19 @@ def _digest(tensors: dict[str, torch.Tensor]) -> str:
     return sha.hexdigest()
 
 
+def projection_prefix(actor_state: dict) -> str | None:
+    """The key prefix of an actor state dict's ``ObservationProjection`` entries (its ``*.basis`` module), None
+    where it has none."""
+    return next((k[: -len("basis")] for k in actor_state if k.endswith(".basis")), None)
+
+
 def share_projection(state: dict, folder: Path) -> dict:
     """A policy-file content whose observation projection (the actor's ``*.basis`` module: 9,634 x 512 on
     activsg2000, the same for every seed of a preset) is moved to ``folder/shared/projection_<sha>.pt``, written
     once for all the policies that have the same one; the content then names it under ``shared`` with its
     sha256, which ``read_policy_file`` checks. A content without a projection comes back unchanged."""
     actor = state["actor"]
-    prefix = next((k[: -len("basis")] for k in actor if k.endswith(".basis")), None)
+    prefix = projection_prefix(actor)
     if prefix is None:
         return state
     part = {k[len(prefix) :]: v for k, v in actor.items() if k.startswith(prefix)}
