@@ -210,7 +210,7 @@ def test_a_run_keeps_its_greedy_starts_in_the_checkpoint_and_starts_from_the_bes
     rounds = ("greedy.validation=50", "greedy.checks=2", "greedy.updates=20", "greedy.starts_every=1")
     result = train(_cfg(tmp_path, *overrides, *rounds), tmp_path / "run")
     start = result["greedy"]["start"]
-    assert [c["frames"] for c in start["candidates"]] == [256, 512, 512]
+    assert [c["frames"] for c in start["candidates"]] == [256, 512]  # the actor kept at 512 is the final one
     best = max(start["candidates"], key=lambda c: (c["validation_success_rate"], -c["validation_loss_mw"]))
     assert (
         start["validation_success_rate"]

@@ -4,7 +4,6 @@ stored benchmark, oracle and AC-OPF optimum labels (``baseline_rows``) and the v
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 
 import numpy as np
@@ -90,7 +89,8 @@ def evaluate_agent(
         meta16 = {**state["meta"], "weights_dtype": "float16"}
         state = {**state, "actor": half_weights(state["actor"]), "meta": meta16}
         full, policy = policy, policy_from_state(state, path, problem, fingerprint)[0]
-        full_solved = own_final_outcomes(run, split_id) if fingerprint is None else None  # on its own grid only
+        # on its own grid only
+        full_solved = own_final_outcomes(run, trained, split_id) if fingerprint is None else None
         if full_solved is None:
             full_solved = evaluate_policy(PlainActor(full), grid, problem, test, env_cfg)["per_snapshot"]["solved"]
     ev = evaluate_policy(PlainActor(policy), grid, problem, test, env_cfg)
@@ -135,16 +135,13 @@ def evaluate_agent(
     return AgentEvaluation(row=row, per_snapshot=snap, policy=policy, state=state, record=record)
 
 
-def own_final_outcomes(run: RunFile, split_id: str) -> np.ndarray | None:
+def own_final_outcomes(run: RunFile, trained: dict, split_id: str) -> np.ndarray | None:
     """Which snapshots the run's own final evaluation of its float32 policy solved (``eval_per_snapshot.npz``),
-    where that policy is the one evaluated here and was measured on this very split (``result.json``'s
-    ``test_split`` is ``split_id``); None otherwise (a saved policy file, another split, a run from before runs
-    recorded their split)."""
-    folder = run.run
-    result, outcomes = folder / "result.json", folder / "eval_per_snapshot.npz"
-    if run.path != folder / POLICY_FILE or not (result.is_file() and outcomes.is_file()):
-        return None
-    if json.loads(result.read_text()).get("test_split") != split_id:
+    where that policy is the one evaluated here and was measured on this very split (its ``result.json``,
+    ``trained``, has ``test_split`` ``split_id``); None otherwise (a saved policy file, another split, a run from
+    before runs recorded their split)."""
+    outcomes = run.run / "eval_per_snapshot.npz"
+    if run.path != run.run / POLICY_FILE or trained.get("test_split") != split_id or not outcomes.is_file():
         return None
     with np.load(outcomes) as saved:
         return saved["solved"]

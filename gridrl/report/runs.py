@@ -88,6 +88,7 @@ RESULT_KEYS = (
     "peak_rss_mb",
     "greedy",
     "rejected_transitions",
+    "test_split",  # the split the run's own final evaluation (eval_per_snapshot.npz) was measured on
 )
 #: the columns of a run's periodic evaluations (``progress.csv``) a report keeps
 PROGRESS_KEYS = TRAINING_LOG_FIELDS[2:]

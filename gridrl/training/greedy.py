@@ -161,7 +161,9 @@ def choose_start(policy: torch.nn.Module, starts: list[dict], frames: int, check
     steps) that solves the most validation snapshots (``check``), then at the lowest mean losses; returns the
     chosen one's figures and every candidate's."""
     final = copy.deepcopy(policy.state_dict())
-    candidates = [(int(kept["frames"]), {**final, **kept["actor"]}) for kept in starts] + [(int(frames), final)]
+    # an actor kept at the last evaluation is the final one: judged once
+    earlier = [kept for kept in starts if int(kept["frames"]) != int(frames)]
+    candidates = [(int(kept["frames"]), {**final, **kept["actor"]}) for kept in earlier] + [(int(frames), final)]
     judged = []
     for at, state in candidates:
         policy.load_state_dict(state)

@@ -41,9 +41,8 @@ class Progress:
     bc: dict | None = None  # the behaviour-cloning warm start's figures (``bc.dataset``), None without one
     init: dict | None = None  # the agent the actor started from (``init_from``), None without one
     greedy: dict | None = None  # the final greedy improvement's figures (``greedy``), once done
-    starts: list = field(
-        default_factory=list
-    )  # the actors kept for the greedy step to start from (``greedy.starts_every``)
+    # the actors kept for the greedy step to start from (``greedy.starts_every``)
+    starts: list = field(default_factory=list)
 
     def state_dict(self) -> dict:
         return dataclasses.asdict(self)
