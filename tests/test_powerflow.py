@@ -560,6 +560,11 @@ def test_dc_warm_start_reaches_the_same_state_in_fewer_iterations(ieee39, outage
     np.testing.assert_allclose(dc.bus_va_deg, plain.bus_va_deg, atol=1e-5)
     np.testing.assert_allclose(dc.loss_mw, plain.loss_mw, atol=1e-5)
     assert dc.n_iter.mean() < plain.n_iter.mean()
+    angles = engine.dc_angle_change(solved, after)  # computed once, shared with the loss estimate
+    np.testing.assert_allclose(engine.dc_warm_start(solved, after, angles), engine.dc_warm_start(solved, after))
+    np.testing.assert_array_equal(
+        engine.dc_loss_change_mw(solved, after, angles), engine.dc_loss_change_mw(solved, after)
+    )
 
 
 def test_dc_loss_change_ranks_redispatches_as_the_ac_losses_do(ieee39):

@@ -137,39 +137,65 @@ def test_evaluation_in_smaller_batches_gives_the_same_snapshots(grid, problem, m
             np.testing.assert_array_equal(pieces[key], value, err_msg=key)
 
 
-def test_greedy_course_with_patience_goes_on_through_a_failing_round_and_keeps_only_passing_ones():
-    """Without retries, a round that solves fewer validation snapshots ends the course, unless ``patience`` is
-    left: the course then goes on from it, never keeps it, and a passing round gives the patience back."""
+def _course(success_before: float, loss_before_mw: float, patience: int = 0):
     from gridrl.training.greedy import GreedyCourse
 
-    policy = torch.nn.Linear(1, 1)
+    return GreedyCourse(10, 5, 0, 0.0, success_before, loss_before_mw, {"weight": torch.zeros(1, 1)}, patience)
 
-    def course(patience):
-        return GreedyCourse(10, 5, 0, 0.0, 1.0, 100.0, {}, patience=patience)
 
-    strict, patient = course(0), course(1)
-    # rounds: pass at 90 MW, fail at 70, pass at 80, fail, fail
-    for success, loss_mw in [(1.0, 90.0), (0.99, 70.0), (1.0, 80.0), (0.98, 60.0), (0.97, 50.0)]:
-        for c in (strict, patient):
+def _judge_rounds(courses, policy, rounds):
+    """Each course that is still running judges each (success, MW) round, with the policy's weight at the MW."""
+    for success, loss_mw in rounds:
+        for c in courses:
             if c.running():
                 with torch.no_grad():
                     policy.weight.fill_(loss_mw)
                 assert c.judge(2, success, loss_mw, policy) is False  # nothing is undone without retries
-    assert strict.stopped and strict.best_loss_mw == 90.0 and strict.kept == 2
-    assert patient.stopped and patient.best_loss_mw == 80.0 and patient.kept == 6 and patient.done == 10
-    assert patient.best_state["weight"].item() == 80.0
+
+
+def test_greedy_course_with_patience_goes_on_through_a_failing_round_and_keeps_only_passing_ones():
+    """Without retries, a round that solves fewer validation snapshots ends the course, unless ``patience`` is
+    left: the course then goes on from it, never keeps it, and a passing round gives the patience back."""
+    policy = torch.nn.Linear(1, 1, bias=False)
+    strict, patient = _course(1.0, 100.0), _course(1.0, 100.0, patience=1)
+    # rounds: pass at 90 MW, fail at 70, pass at 80, fail, fail
+    _judge_rounds((strict, patient), policy, [(1.0, 90.0), (0.99, 70.0), (1.0, 80.0), (0.98, 60.0), (0.97, 50.0)])
+    assert strict.stopped and patient.stopped and patient.done == 10
+    assert strict.keep(policy) == {"updates_kept": 2, "success": 1.0, "loss_mw": 90.0}
+    assert policy.weight.item() == 90.0
+    assert patient.keep(policy) == {"updates_kept": 6, "success": 1.0, "loss_mw": 80.0}
+    assert policy.weight.item() == 80.0
 
 
 def test_greedy_course_prefers_the_round_that_solves_more():
     """From a policy that solves few validation snapshots (a diverged one's mean losses are low: its rows carry
     none), the best round is the one that solves the most, not the one with the lowest mean losses."""
-    from gridrl.training.greedy import GreedyCourse
+    c, policy = _course(0.01, 0.0), torch.nn.Linear(1, 1, bias=False)
+    _judge_rounds([c], policy, [(0.85, 965.8), (0.995, 856.2), (0.995, 870.0)])
+    assert c.keep(policy) == {"updates_kept": 4, "success": 0.995, "loss_mw": 856.2}
 
-    c = GreedyCourse(6, 3, 0, 0.0, 0.01, 0.0, {})
-    policy = torch.nn.Linear(1, 1)
-    for success, loss_mw in [(0.85, 965.8), (0.995, 856.2), (0.995, 870.0)]:
-        c.judge(2, success, loss_mw, policy)
-    assert c.best_success == 0.995 and c.best_loss_mw == 856.2 and c.kept == 4
+
+def test_greedy_confirmation_refuses_rounds_that_solve_fewer_confirmation_snapshots_than_the_start():
+    """``greedy.confirm``: the best-ranked round that fails more confirmation snapshots than the start is refused
+    and the next-ranked one is checked; when every one is refused the policy goes back to the start."""
+    policy = torch.nn.Linear(1, 1, bias=False)
+    confirmation = {0.0: 0.999, 90.0: 0.9995, 85.0: 0.998, 80.0: 0.997}  # weight (start 0) -> confirmation solved
+    c = _course(1.0, 100.0, patience=1)
+    _judge_rounds([c], policy, [(1.0, 90.0), (1.0, 80.0), (0.999, 70.0), (1.0, 85.0)])
+    assert [r.loss_mw for r in c.ranked()] == [80.0, 85.0, 90.0]  # the round at 70 MW lost a validation snapshot
+    kept = c.keep(policy, lambda: confirmation[policy.weight.item()])
+    assert kept == {
+        "updates_kept": 2,
+        "success": 1.0,
+        "loss_mw": 90.0,
+        "confirm_success_rate_before": 0.999,
+        "confirm_success_rate": 0.9995,
+        "confirm_refused": 2,
+    }
+    assert policy.weight.item() == 90.0
+    confirmation[90.0] = 0.99
+    assert c.keep(policy, lambda: confirmation[policy.weight.item()])["updates_kept"] == 0
+    assert policy.weight.item() == 0.0
 
 
 def test_greedy_start_is_the_kept_actor_that_solves_most_then_at_the_lowest_losses():
@@ -208,7 +234,10 @@ def test_a_run_keeps_its_greedy_starts_in_the_checkpoint_and_starts_from_the_bes
     resumed run), and the greedy step says which of them and the final actor it started from."""
     overrides = ("seed=3", "collector.total_frames=512", "eval.every_frames=256", "exploration=none", "greedy=dc")
     rounds = ("greedy.validation=50", "greedy.checks=2", "greedy.updates=20", "greedy.starts_every=1")
-    result = train(_cfg(tmp_path, *overrides, *rounds), tmp_path / "run")
+    result = train(_cfg(tmp_path, *overrides, *rounds, "greedy.confirm=30"), tmp_path / "run")
+    greedy = result["greedy"]
+    assert greedy["confirm_snapshots"] == 30 and 0 <= greedy["confirm_refused"] <= greedy["updates"]
+    assert greedy["confirm_success_rate"] >= greedy["confirm_success_rate_before"]
     start = result["greedy"]["start"]
     assert [c["frames"] for c in start["candidates"]] == [256, 512]  # the actor kept at 512 is the final one
     best = max(start["candidates"], key=lambda c: (c["validation_success_rate"], -c["validation_loss_mw"]))

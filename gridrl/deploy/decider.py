@@ -279,15 +279,20 @@ class EnsembleDecider:
         return np.concatenate([a.cpu().numpy().reshape(1, -1) for a in actions])
 
     def _estimate(
-        self, post: PowerFlowResult, inputs: PowerFlowInputs, setpoints: np.ndarray, shed_mw: np.ndarray
+        self,
+        post: PowerFlowResult,
+        inputs: PowerFlowInputs,
+        setpoints: np.ndarray,
+        shed_mw: np.ndarray,
+        angles: np.ndarray | None,
     ) -> np.ndarray:
         """(m,) the ranking of ``validation="ranked"``: each proposal's DC estimate of its loss change from the
-        snapshot's state (``PowerFlowEngine.dc_loss_change_mw``), or its production cost at its setpoints, plus
-        ``SHED_RANK_WEIGHT`` x the MW it sheds (``shed_mw``, (m,))."""
+        snapshot's state (``PowerFlowEngine.dc_loss_change_mw`` of the proposals' DC ``angles``), or its
+        production cost at its setpoints, plus ``SHED_RANK_WEIGHT`` x the MW it sheds (``shed_mw``, (m,))."""
         if self.objective == "production_cost_per_h":
             estimate = production_cost_per_h(self.grid, setpoints)
         else:
-            estimate = self.problem.engine.dc_loss_change_mw(post, inputs)
+            estimate = None if angles is None else self.problem.engine.dc_loss_change_mw(post, inputs, angles)
         return (np.zeros(len(setpoints)) if estimate is None else estimate) + SHED_RANK_WEIGHT * shed_mw
 
     def _validate(
@@ -297,18 +302,20 @@ class EnsembleDecider:
         setpoints: np.ndarray,
         shed_mw: np.ndarray,
         rows: np.ndarray,
+        angles: np.ndarray | None = None,
     ) -> _Validation:
         """AC power flows of the proposals ``rows`` on parallel threads. Warm-started from the snapshot's state,
         moved by the DC response to the proposals' mean change of injections where the engine takes the chord
-        method (a large grid: ACTIVSg2000 14 -> 9 iterations); on a small grid the DC solve costs more than it
-        saves (ieee118: 0.1 ms for 0.6 of a 0.04 ms iteration per row)."""
+        method (a large grid: ACTIVSg2000 14 -> 9 iterations; ``angles``: every proposal's DC angle changes where
+        the ranking computed them); on a small grid the DC solve costs more than it saves (ieee118: 0.1 ms for 0.6
+        of a 0.04 ms iteration per row)."""
         part = inputs.rows(rows)
         engine = self.problem.engine
-        res = self.problem.solve(
-            part,
-            v_start=engine.dc_warm_start(post, part) if engine.chord else complex_voltage(post),
-            n_threads=min(len(rows), self.validation_threads),
-        )
+        if engine.chord:
+            v_start = engine.dc_warm_start(post, part, None if angles is None else angles[rows])
+        else:
+            v_start = complex_voltage(post)
+        res = self.problem.solve(part, v_start=v_start, n_threads=min(len(rows), self.validation_threads))
         ok, count = self._feasible(res, setpoints[rows])
         objective = self._objective(res, shed_mw[rows])
         return _Validation(rows=rows, result=res, feasible=ok, overflow_count=count, objective=objective)
@@ -370,13 +377,16 @@ class EnsembleDecider:
                 mode=self._action_modes[valid],
             )
             inputs, shed_mw = snap.inputs(setpoints, shed), shed.sum(axis=1)
-            rows, estimate = np.arange(m), None
+            rows, estimate, angles = np.arange(m), None, None
             if self.validation == "ranked" and m > 1:
-                estimate = self._estimate(post, inputs, setpoints, shed_mw)
+                if self.objective == "loss_mw":  # the ranking's DC angles also move the validation's start
+                    angles = self.problem.engine.dc_angle_change(post, inputs)
+                estimate = self._estimate(post, inputs, setpoints, shed_mw, angles)
                 rows = np.argsort(estimate, kind="stable")
-            checked = self._validate(post, inputs, setpoints, shed_mw, rows[:1] if estimate is not None else rows)
+            first = rows[:1] if estimate is not None else rows
+            checked = self._validate(post, inputs, setpoints, shed_mw, first, angles)
             if estimate is not None and not checked.feasible.any():  # the predicted best failed: validate the rest
-                checked = checked.followed_by(self._validate(post, inputs, setpoints, shed_mw, rows[1:]))
+                checked = checked.followed_by(self._validate(post, inputs, setpoints, shed_mw, rows[1:], angles))
             by_agent.update(checked.candidates(valid, estimate))
         candidates = [by_agent[i] for i in range(n)]
         t3 = time.perf_counter()

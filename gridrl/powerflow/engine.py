@@ -296,24 +296,37 @@ class PowerFlowEngine:
             )
 
     # ------------------------------------------------------------------ warm start
-    def dc_warm_start(self, result: PowerFlowResult, inputs: PowerFlowInputs) -> np.ndarray:
+    def dc_warm_start(
+        self, result: PowerFlowResult, inputs: PowerFlowInputs, angles: np.ndarray | None = None
+    ) -> np.ndarray:
         """(n_bus,) complex voltages to start ``inputs``' rows from: ``result``'s first row (a solved state of
         the rows' topology, the first row's outage: e.g. a snapshot before its re-dispatch) with its angles
-        moved by the DC power-flow response to the rows' mean change of net bus injection (``_dc_angles``).
-        Only a starting point: the rows are solved to the same tolerance from it, in fewer iterations when
-        the change is large (ACTIVSg2000 re-dispatch proposals: 14 -> 9 chord iterations)."""
+        moved by the DC power-flow response to the rows' mean change of net bus injection (``_dc_angles``;
+        ``angles``: the rows' own ``dc_angle_change``, already computed, whose mean it is). Only a starting
+        point: the rows are solved to the same tolerance from it, in fewer iterations when the change is large
+        (ACTIVSg2000 re-dispatch proposals: 14 -> 9 chord iterations)."""
         angle = np.deg2rad(result.bus_va_deg[0])
-        moved = self._dc_angles(result, inputs, mean=True)
+        moved = self._dc_angles(result, inputs, mean=True) if angles is None else angles.mean(axis=0, keepdims=True)
         if moved is not None:
             angle = angle + moved[0]
         return (result.bus_vm_pu[0] * np.exp(1j * angle)).astype(np.complex128)
 
-    def dc_loss_change_mw(self, result: PowerFlowResult, inputs: PowerFlowInputs) -> np.ndarray | None:
+    def dc_angle_change(self, result: PowerFlowResult, inputs: PowerFlowInputs) -> np.ndarray | None:
+        """(B, n_bus) DC angle changes (rad) from ``result``'s first row to each row of ``inputs``
+        (``_dc_angles``), for ``dc_loss_change_mw`` and ``dc_warm_start`` to share; None where the topology has
+        no DC solution."""
+        return self._dc_angles(result, inputs, mean=False)
+
+    def dc_loss_change_mw(
+        self, result: PowerFlowResult, inputs: PowerFlowInputs, angles: np.ndarray | None = None
+    ) -> np.ndarray | None:
         """(B,) estimated change of branch losses (MW) from ``result``'s first row to each row of ``inputs``:
-        the solved active flows moved by their DC response (``_dc_angles``), losses r P^2 per branch. A
-        ranking of nearby alternatives, not a loss figure (reactive flows and voltages are held); None
-        where the topology has no DC solution (an island without the reference bus)."""
-        angles = self._dc_angles(result, inputs, mean=False)
+        the solved active flows moved by their DC response (``dc_angle_change``, or ``angles`` where already
+        computed), losses r P^2 per branch. A ranking of nearby alternatives, not a loss figure (reactive flows
+        and voltages are held); None where the topology has no DC solution (an island without the reference
+        bus)."""
+        if angles is None:
+            angles = self.dc_angle_change(result, inputs)
         if angles is None:
             return None
         b = self._dc[int(inputs.branch_outage[0])][1]

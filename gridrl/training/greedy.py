@@ -24,7 +24,7 @@ from gridrl.training.builders import DC_STATE_KEYS, after_projection
 from gridrl.training.config import ConfigError
 from gridrl.training.evaluation import evaluate_policy
 from gridrl.training.policy_file import projection_prefix
-from gridrl.training.splits import validation_split
+from gridrl.training.splits import confirmation_split, validation_split
 
 
 def greedy_enabled(cfg: DictConfig) -> bool:
@@ -84,32 +84,39 @@ def greedy_model(
 
 
 @dataclass
+class StandingRound:
+    """A round of the greedy step that beats the start on the validation split: its success there, its mean
+    losses, the updates in its policy and the policy's state (less a fixed observation projection)."""
+
+    success: float
+    loss_mw: float
+    updates: int
+    state: dict
+
+
+@dataclass
 class GreedyCourse:
     """Which rounds of the greedy step stand. A round stands while the policy solves at least as many validation
-    snapshots as before the first round; the best such round (the most validation snapshots solved, then the
-    lowest mean losses) is kept. The first round that solves fewer ends the course, unless retries are left: then
-    it is undone and taken again with four times the cost weight; or, without retries, unless ``patience`` is
-    left: then the course goes on from it (it is never kept), and a round that stands again gives the patience
-    back. The policy ends at the best round."""
+    snapshots as before the first round; those that beat the start (more snapshots solved, or as many at lower mean
+    losses) are ranked by snapshots solved, then mean losses, and the best is kept (``keep``). The first round that
+    solves fewer ends the course, unless retries are left: then it is undone and taken again with four times the
+    cost weight; or, without retries, unless ``patience`` is left: then the course goes on from it (it is never
+    kept), and a round that stands again gives the patience back."""
 
     total_updates: int
     rounds: int
     retries_left: int
     cost_weight: float
     success_before: float
-    best_loss_mw: float
-    best_state: dict
+    loss_before_mw: float
+    start_state: dict
     patience: int = 0
     failed_in_a_row: int = 0
-    best_success: float = field(init=False)  # the best round's validation success (``success_before`` at first)
+    standing: list[StandingRound] = field(default_factory=list)
     round: int = 0
     done: int = 0  # updates taken, undone ones included
     applied: int = 0  # updates in the current policy
-    kept: int = 0  # updates in the best policy
     stopped: bool = False
-
-    def __post_init__(self):
-        self.best_success = self.success_before
 
     def running(self) -> bool:
         return not self.stopped and self.round < self.rounds
@@ -135,11 +142,45 @@ class GreedyCourse:
             self.stopped = True
             return False
         self.failed_in_a_row = 0
-        if success > self.best_success or (success == self.best_success and mean_loss_mw < self.best_loss_mw):
-            self.kept, self.best_loss_mw, self.best_success = self.applied, mean_loss_mw, success
-            self.best_state = copy.deepcopy(policy.state_dict())
+        if success > self.success_before or mean_loss_mw < self.loss_before_mw:
+            state = _without_projection(policy.state_dict())
+            self.standing.append(StandingRound(success, mean_loss_mw, self.applied, state))
         self.round += 1
         return False
+
+    def ranked(self) -> list[StandingRound]:
+        """The rounds that beat the start, best first: the most validation snapshots solved, then the lowest mean
+        losses (an earlier round before a later one at the same figures)."""
+        return sorted(self.standing, key=lambda r: (-r.success, r.loss_mw))
+
+    def keep(self, policy: torch.nn.Module, confirm: Callable[[], float] | None = None) -> dict:
+        """Leave ``policy`` at the kept round: the best-ranked one; with ``confirm`` (the policy's success on a
+        confirmation split), the best-ranked one that solves at least as many confirmation snapshots as the start,
+        else the start. Returns the kept figures (``updates_kept``, ``success``, ``loss_mw``) and, with ``confirm``,
+        the confirmation's (``confirm_success_rate_before``, ``confirm_success_rate``, ``confirm_refused``)."""
+        kept = {"updates_kept": 0, "success": self.success_before, "loss_mw": self.loss_before_mw}
+        figures = {}
+        if confirm is not None:
+            policy.load_state_dict(self.start_state)
+            before = confirm()
+            figures = {"confirm_success_rate_before": before, "confirm_success_rate": before, "confirm_refused": 0}
+        for candidate in self.ranked():
+            policy.load_state_dict({**self.start_state, **candidate.state})
+            if confirm is not None:
+                success = confirm()
+                print(
+                    f"greedy confirmation: the round at {candidate.updates} updates solves {success:.4f} of the "
+                    f"confirmation snapshots, the start {figures['confirm_success_rate_before']:.4f}"
+                )
+                if success < figures["confirm_success_rate_before"]:
+                    figures["confirm_refused"] += 1
+                    continue
+                figures["confirm_success_rate"] = success
+            kept = {"updates_kept": candidate.updates, "success": candidate.success, "loss_mw": candidate.loss_mw}
+            break
+        else:
+            policy.load_state_dict(self.start_state)
+        return {**kept, **figures}
 
 
 def keep_start(cfg: DictConfig, policy: torch.nn.Module, progress) -> None:
@@ -188,7 +229,9 @@ def greedy_improvement(cfg: DictConfig, setup, model=None, starts: list | None =
     0). ``model`` (``greedy_model``) adds the DC model's term; with ``greedy.objective=dc`` it stands in for the
     reward critics. ``updates`` counts every step taken, undone ones included; ``updates_kept`` those in the
     returned policy. ``starts`` (``keep_start``'s, with the final actor at ``frames`` env steps): the step starts
-    from the best of them on the validation split (``choose_start``)."""
+    from the best of them on the validation split (``choose_start``). ``greedy.confirm`` n > 0: the kept round
+    must also solve at least as many of n more snapshots (``confirmation_split``) as the start did
+    (``GreedyCourse.keep``), so that a round is not kept for a clean validation split it passed by chance."""
     g, learner = cfg.greedy, setup.learner
     n = int(g.updates)
     if len(setup.buffer) < int(cfg.optim.batch_size):
@@ -228,8 +271,8 @@ def greedy_improvement(cfg: DictConfig, setup, model=None, starts: list | None =
         retries_left=int(g.retries) if weight > 0 else 0,
         cost_weight=weight,
         success_before=success_before,
-        best_loss_mw=loss_before,
-        best_state=copy.deepcopy(policy.state_dict()),
+        loss_before_mw=loss_before,
+        start_state=copy.deepcopy(policy.state_dict()),
         patience=int(g.get("patience", 0)),
     )
     while course.running():
@@ -248,18 +291,26 @@ def greedy_improvement(cfg: DictConfig, setup, model=None, starts: list | None =
         if course.judge(steps, success, mean_loss, policy):
             policy.load_state_dict(start[0])
             optim.load_state_dict(start[1])
-    policy.load_state_dict(course.best_state)
+    confirm = None
+    if int(g.get("confirm") or 0) > 0:
+        confirmation = confirmation_split(cfg, setup.problem)
+
+        def confirm() -> float:
+            return evaluate_policy(policy, setup.grid, setup.problem, confirmation, cfg.env)["success_rate"]
+
+    kept = course.keep(policy, confirm)
     for p, flag in zip(params, grad_before):
         p.requires_grad_(flag)
     with torch.no_grad():
         objective_after = -float(objective(probe, weight))
     print(
-        f"greedy improvement: {course.kept} of {course.done} updates kept, objective {objective_before:.4f} -> "
-        f"{objective_after:.4f}, validation losses {loss_before:.2f} -> {course.best_loss_mw:.2f} MW"
+        f"greedy improvement: {kept['updates_kept']} of {course.done} updates kept, objective "
+        f"{objective_before:.4f} -> {objective_after:.4f}, validation losses {loss_before:.2f} -> "
+        f"{kept['loss_mw']:.2f} MW"
     )
     return {
         "updates": course.done,
-        "updates_kept": course.kept,
+        "updates_kept": kept["updates_kept"],
         "objective": str(g.objective),
         "cost_weight": weight,
         "cost_weight_final": course.cost_weight,
@@ -268,6 +319,12 @@ def greedy_improvement(cfg: DictConfig, setup, model=None, starts: list | None =
         "validation_snapshots": int(validation.batch_size[0]),
         "validation_success_rate": success_before,
         "validation_loss_mw_before": loss_before,
-        "validation_loss_mw_after": course.best_loss_mw,
+        "validation_success_rate_after": kept["success"],
+        "validation_loss_mw_after": kept["loss_mw"],
+        **(
+            {"confirm_snapshots": int(g.confirm), **{k: v for k, v in kept.items() if k.startswith("confirm")}}
+            if confirm is not None
+            else {}
+        ),
         **({"start": chosen} if chosen is not None else {}),
     }

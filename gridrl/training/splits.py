@@ -58,8 +58,19 @@ def eval_dataset(cfg: DictConfig, grid, problem: ControlProblem | None = None):
 def validation_split(cfg: DictConfig, problem: ControlProblem) -> TensorDict:
     """``greedy.validation`` snapshots of the training distribution drawn with their own seed (neither the
     test split's nor the run's), cached beside the test split: what the greedy improvement is checked on."""
-    n, seed = int(cfg.greedy.validation), 1_000_000 + int(cfg.seed)
-    out = Path(cfg.dataset.cache_dir) / f"{problem.grid.name}_val{n}_s{seed}{_scenario_tag(problem.grid)}"
+    return _own_split(cfg, problem, "val", int(cfg.greedy.validation), 1_000_000 + int(cfg.seed))
+
+
+def confirmation_split(cfg: DictConfig, problem: ControlProblem) -> TensorDict:
+    """``greedy.confirm`` snapshots of the training distribution drawn with a seed of their own (neither the
+    validation split's, the test split's nor the run's), cached beside the test split: what the greedy step's kept
+    round is checked on once more."""
+    return _own_split(cfg, problem, "confirm", int(cfg.greedy.confirm), 2_000_000 + int(cfg.seed))
+
+
+def _own_split(cfg: DictConfig, problem: ControlProblem, name: str, n: int, seed: int) -> TensorDict:
+    """``n`` snapshots drawn with ``seed``, without oracle labels, cached in ``dataset.cache_dir``."""
+    out = Path(cfg.dataset.cache_dir) / f"{problem.grid.name}_{name}{n}_s{seed}{_scenario_tag(problem.grid)}"
     config = DatasetConfig(
         n_snapshots=n + 1,
         test_size=n,
