@@ -170,6 +170,7 @@ def test_stacked_ensemble_forward_matches_each_policy(problem, tmp_path, test_sp
     # behind a projection they share (large-grid presets), one observation or a batch, with an ELU network
     n_obs, width = observation_size(grid), 12
     basis = torch.linalg.qr(torch.randn(n_obs, width, generator=torch.Generator().manual_seed(1)))[0]
+    basis[::7] = 0.0  # features of no principal direction: left out of the stack's product
     projected = []
     for seed in (6, 7):
         torch.manual_seed(seed)
@@ -181,6 +182,7 @@ def test_stacked_ensemble_forward_matches_each_policy(problem, tmp_path, test_sp
             norm.set_statistics(torch.randn(width), torch.rand(width) + 0.5)
         projected.append(policy)
     stack = StackedPolicies.of(projected, projected[0].projection)
+    assert stack.projection[2].shape[1] == n_obs - len(range(0, n_obs, 7))  # the unused features left out
     with torch.no_grad():
         for batch in (obs[:1], obs):
             for k, policy in enumerate(projected):

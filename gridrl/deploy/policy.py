@@ -117,15 +117,17 @@ class StackedPolicies:
         # torch's matrix-vector product reads the transposed basis faster than numpy's single-threaded one (0.9 ms
         # against 1.2), and numpy's threaded one (0.6 ms) leaves BLAS threads spinning on the cores the validation
         # power flows need next (4 ms slower)
-        self.projection = (
-            None
-            if projection is None
-            else (
-                projection.obs_mean.detach().float(),
-                projection.obs_std.detach().float(),
-                projection.basis.detach().float().T.contiguous(),
+        self.projection = None
+        if projection is not None:
+            # features of no principal direction (constant in the fitting data: case4661 2,023 of 19,058) left out
+            basis = projection.basis.detach().float()
+            used = basis.abs().amax(dim=1) > 0
+            self.projection = (
+                projection.obs_mean.detach().float()[used],
+                projection.obs_std.detach().float()[used],
+                basis[used].T.contiguous(),
+                None if bool(used.all()) else used.nonzero().squeeze(1),
             )
-        )
         self.obs_mean = np.stack([numpy(m.obs_mean) for m in normalizers])[:, None]  # (K, 1, d)
         self.obs_std = np.stack([numpy(m.obs_std) for m in normalizers])[:, None]
         linear = [position for position, m in enumerate(layers[0]) if isinstance(m, nn.Linear)]
@@ -176,8 +178,9 @@ class StackedPolicies:
 
     def _forward(self, observation: np.ndarray | torch.Tensor) -> np.ndarray:
         if self.projection is not None:
-            mean, std, basis_t = self.projection
-            z = (torch.as_tensor(observation, dtype=torch.float32) - mean) / std
+            mean, std, basis_t, used = self.projection
+            x = torch.as_tensor(observation, dtype=torch.float32)
+            z = ((x if used is None else x.index_select(1, used)) - mean) / std
             observation = torch.mv(basis_t, z[0])[None] if len(z) == 1 else z @ basis_t.T
         if isinstance(observation, torch.Tensor):
             observation = observation.detach().cpu().numpy()
