@@ -22,6 +22,7 @@ decider per power-flow algorithm, taking turns decision by decision, so that eac
 
 import argparse
 import copy
+import itertools
 
 import numpy as np
 import torch
@@ -54,6 +55,12 @@ def main() -> None:
     parser.add_argument("--dataset", default=None, help="with --report: the dataset whose test snapshots to decide")
     parser.add_argument(
         "--validation-threads", default=None, help="with --report: comma-separated thread counts to compare"
+    )
+    parser.add_argument(
+        "--projection-threads",
+        default=None,
+        help="with --report: comma-separated thread counts of the shared projection to compare (default: the "
+        "validation's)",
     )
     parser.add_argument(
         "--validation", default="all", help="with --report: comma-separated EnsembleDecider validation modes"
@@ -147,55 +154,61 @@ def trained_ensemble(args) -> None:
         problems[name] = other
     threads = [None] if args.validation_threads is None else [int(t) for t in args.validation_threads.split(",")]
     reference = {}  # validation="all"'s decisions, for what the other modes change
-    for mode in args.validation.split(","):
-        for n_threads in threads:
-            deciders = {
-                algorithm: EnsembleDecider.from_report(
-                    p, args.report, fallback="oracle", validation_threads=n_threads, validation=mode
+    projections = [None] if args.projection_threads is None else [int(t) for t in args.projection_threads.split(",")]
+    for mode, n_threads, projection_threads in itertools.product(args.validation.split(","), threads, projections):
+        deciders = {
+            algorithm: EnsembleDecider.from_report(
+                p,
+                args.report,
+                fallback="oracle",
+                validation_threads=n_threads,
+                validation=mode,
+                projection_threads=projection_threads,
+            )
+            for algorithm, p in problems.items()
+        }
+        runs = {
+            algorithm: {"parts": {"observation": [], "policies": [], "validation": []}, "sources": {}}
+            for algorithm in deciders
+        }
+        for run in runs.values():
+            run.update(validated=[], picks=[])
+        for i in range(n + 5):
+            snap, post = cases[i % n]
+            for algorithm, decider in deciders.items():  # taking turns: the same minutes of the host for each
+                d = decider.decide(snap, post=post)
+                if i < 5:
+                    continue
+                run = runs[algorithm]
+                for key, values in run["parts"].items():
+                    values.append(d.timings_ms[key])
+                kind = d.source.split()[0]
+                run["sources"][kind] = run["sources"].get(kind, 0) + 1
+                run["validated"].append(sum(bool(c.get("validated")) for c in d.candidates))
+                run["picks"].append((d.source, d.loss_mw))
+        for algorithm, run in runs.items():
+            decider, parts, picks = deciders[algorithm], run["parts"], run["picks"]
+            p50, p99 = percentiles(np.sum(list(parts.values()), axis=0))
+            detail = ", ".join(f"{k} p50 {np.percentile(v, 50):.2f}" for k, v in parts.items())
+            line = (
+                f"{report['grid']}: trained ensemble of {len(decider.policies)} ({args.report}), {n} test "
+                "snapshots, "
+                f"validation {mode!r} on {decider.validation_threads} threads, projection on "
+                f"{decider._stack.projection_threads if decider._stack else 1}, {algorithm}: observation + policies "
+                f"+ validation p50 {p50:.2f} / p99 {p99:.2f} ms ({detail}); power flows per decision "
+                f"{np.mean(run['validated']):.2f}; decisions by source {run['sources']}"
+            )
+            if mode == "all":
+                reference.setdefault("picks", picks)
+            if "picks" in reference and picks is not reference["picks"]:
+                same = [a[0] == b[0] for a, b in zip(picks, reference["picks"])]
+                gap = max((abs(a[1] - b[1]) for a, b, s in zip(picks, reference["picks"], same) if s), default=0.0)
+                extra = np.mean([b[1] - a[1] for a, b in zip(reference["picks"], picks)])
+                line += (
+                    f"; the same decision as the first 'all' in {sum(same)}/{len(picks)} (losses apart by at most "
+                    f"{gap:.1e} MW there), {extra:+.3f} MW of losses on average"
                 )
-                for algorithm, p in problems.items()
-            }
-            runs = {
-                algorithm: {"parts": {"observation": [], "policies": [], "validation": []}, "sources": {}}
-                for algorithm in deciders
-            }
-            for run in runs.values():
-                run.update(validated=[], picks=[])
-            for i in range(n + 5):
-                snap, post = cases[i % n]
-                for algorithm, decider in deciders.items():  # taking turns: the same minutes of the host for each
-                    d = decider.decide(snap, post=post)
-                    if i < 5:
-                        continue
-                    run = runs[algorithm]
-                    for key, values in run["parts"].items():
-                        values.append(d.timings_ms[key])
-                    kind = d.source.split()[0]
-                    run["sources"][kind] = run["sources"].get(kind, 0) + 1
-                    run["validated"].append(sum(bool(c.get("validated")) for c in d.candidates))
-                    run["picks"].append((d.source, d.loss_mw))
-            for algorithm, run in runs.items():
-                decider, parts, picks = deciders[algorithm], run["parts"], run["picks"]
-                p50, p99 = percentiles(np.sum(list(parts.values()), axis=0))
-                detail = ", ".join(f"{k} p50 {np.percentile(v, 50):.2f}" for k, v in parts.items())
-                line = (
-                    f"{report['grid']}: trained ensemble of {len(decider.policies)} ({args.report}), {n} test "
-                    "snapshots, "
-                    f"validation {mode!r} on {decider.validation_threads} threads, {algorithm}: observation + policies "
-                    f"+ validation p50 {p50:.2f} / p99 {p99:.2f} ms ({detail}); power flows per decision "
-                    f"{np.mean(run['validated']):.2f}; decisions by source {run['sources']}"
-                )
-                if mode == "all":
-                    reference.setdefault("picks", picks)
-                if "picks" in reference and picks is not reference["picks"]:
-                    same = [a[0] == b[0] for a, b in zip(picks, reference["picks"])]
-                    gap = max((abs(a[1] - b[1]) for a, b, s in zip(picks, reference["picks"], same) if s), default=0.0)
-                    extra = np.mean([b[1] - a[1] for a, b in zip(reference["picks"], picks)])
-                    line += (
-                        f"; the same decision as the first 'all' in {sum(same)}/{len(picks)} (losses apart by at most "
-                        f"{gap:.1e} MW there), {extra:+.3f} MW of losses on average"
-                    )
-                print(line, flush=True)
+            print(line, flush=True)
 
 
 if __name__ == "__main__":

@@ -184,9 +184,12 @@ def test_stacked_ensemble_forward_matches_each_policy(problem, tmp_path, test_sp
     stack = StackedPolicies.of(projected, projected[0].projection)
     assert stack.projection[2].shape[1] == n_obs - len(range(0, n_obs, 7))  # the unused features left out
     with torch.no_grad():
+        one = stack(obs[:1])
         for batch in (obs[:1], obs):
             for k, policy in enumerate(projected):
                 np.testing.assert_allclose(stack(batch)[k], policy(batch).numpy(), atol=1e-6, rtol=0)
+        stack.projection_threads = 3  # one observation's projection on three threads: the same actions
+        np.testing.assert_allclose(stack(obs[:1]), one, atol=1e-6, rtol=0)
     torch.manual_seed(0)
     wider = deterministic_policy(make_actor(observation_size(grid), grid.n_plant, [48, 32]), grid.n_plant)
     assert StackedPolicies.of([*policies, wider]) is None

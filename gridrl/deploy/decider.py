@@ -135,6 +135,8 @@ class EnsembleDecider:
             first is validated alone and executed if feasible, else the others are validated as with
             ``"all"``; one power flow instead of five where agents are mostly right, on a grid whose power
             flow costs milliseconds). Either way only an AC-validated feasible action is executed.
+        projection_threads: threads of the shared observation projection's product where the policies share one
+            (default: ``validation_threads``, which wait for it).
         policy_fingerprint: the grid fingerprint the policies must carry (default: ``problem``'s grid's); another
             grid's, for agents deciding on a changed grid of their layout (``make_report(grid=)``: a unit out).
     """
@@ -149,6 +151,7 @@ class EnsembleDecider:
         validation_threads: int | None = None,
         validation: str = "all",
         policy_fingerprint: str | None = None,
+        projection_threads: int | None = None,
     ):
         if fallback not in FALLBACKS:
             raise ValueError(f"fallback must be one of {list(FALLBACKS)}, got {fallback!r}")
@@ -181,6 +184,8 @@ class EnsembleDecider:
         )
         if self._stack is not None and self.validation_threads > 1:
             self._stack.blas_threads = 1
+        if self._stack is not None:
+            self._stack.projection_threads = int(projection_threads or self.validation_threads)
         # how each agent's action maps to setpoints (its training env's action_mode; eq. 18 by default)
         self._action_modes = np.array([action_mode_of(p) or LEGACY_ACTION_MODE for p in self.policies])
         unknown = sorted(set(self._action_modes) - set(ACTION_MODES))

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import functools
 import hashlib
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -168,6 +169,10 @@ class StackedPolicies:
     #: (activsg2000 agents without a projection, 9,634 inputs: the validation 4-8 ms slower); on one validation
     #: thread the BLAS threads help (ieee118: 0.1 ms)
     blas_threads: int | None = None
+    #: threads of the shared projection's product for one observation, its output rows split between them
+    #: (``EnsembleDecider(projection_threads=)``: the validation's threads, idle while the policies run)
+    projection_threads: int = 1
+    _pool: tuple[int, ThreadPoolExecutor] | None = None  # (its workers, the pool)
 
     def __call__(self, observation: np.ndarray | torch.Tensor) -> np.ndarray:
         """(K, B, n_actions) float32 actions in [-1, 1] of a (B, obs_size) observation."""
@@ -181,7 +186,7 @@ class StackedPolicies:
             mean, std, basis_t, used = self.projection
             x = torch.as_tensor(observation, dtype=torch.float32)
             z = ((x if used is None else x.index_select(1, used)) - mean) / std
-            observation = torch.mv(basis_t, z[0])[None] if len(z) == 1 else z @ basis_t.T
+            observation = self._project_one(basis_t, z[0])[None] if len(z) == 1 else z @ basis_t.T
         if isinstance(observation, torch.Tensor):
             observation = observation.detach().cpu().numpy()
         x = (np.asarray(observation, dtype=np.float32)[None] - self.obs_mean) / self.obs_std
@@ -191,6 +196,24 @@ class StackedPolicies:
             if act is not None:
                 x = act(x)
         return np.tanh(x, out=x)
+
+    def _project_one(self, basis_t: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+        """``basis_t @ z`` on ``projection_threads`` threads, each the product of a block of rows (torch leaves
+        the interpreter lock while it multiplies): the same numbers as one product up to float32
+        summation order."""
+        n = min(int(self.projection_threads), basis_t.shape[0])
+        if n <= 1:
+            return torch.mv(basis_t, z)
+        if self._pool is None or self._pool[0] != n - 1:
+            self._pool = (n - 1, ThreadPoolExecutor(max_workers=n - 1, thread_name_prefix="gridrl-projection"))
+        out = torch.empty(basis_t.shape[0], dtype=basis_t.dtype)
+        bounds = np.linspace(0, basis_t.shape[0], n + 1).astype(int)
+        blocks = list(zip(bounds[:-1], bounds[1:]))
+        futures = [self._pool[1].submit(torch.mv, basis_t[a:b], z, out=out[a:b]) for a, b in blocks[1:]]
+        torch.mv(basis_t[blocks[0][0] : blocks[0][1]], z, out=out[blocks[0][0] : blocks[0][1]])
+        for future in futures:
+            future.result()
+        return out
 
 
 @functools.cache
