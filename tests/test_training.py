@@ -249,3 +249,33 @@ def test_a_run_keeps_its_greedy_starts_in_the_checkpoint_and_starts_from_the_bes
     assert start["validation_loss_mw"] == best["validation_loss_mw"] == result["greedy"]["validation_loss_mw_before"]
     kept = read_checkpoint(tmp_path / "run" / "checkpoint.pt")["progress"]["starts"]
     assert [k["frames"] for k in kept] == [256, 512] and not any(k.endswith(".basis") for k in kept[0]["actor"])
+
+
+def test_a_finished_runs_greedy_step_taken_again_goes_into_a_new_folder(tmp_path):
+    """``greedy_again`` (recipes/greedy.py): the greedy step of a finished run taken again with other settings from
+    its checkpoint and its policy before the step, into a new run folder (the run left as it was); bad folders are
+    refused before any work."""
+    from omegaconf import OmegaConf
+
+    from gridrl.training.config import ConfigError
+    from gridrl.training.greedy_again import greedy_again
+
+    overrides = ("seed=3", "collector.total_frames=512", "eval.every_frames=256", "exploration=none", "greedy=dc")
+    rounds = ("greedy.validation=50", "greedy.checks=2", "greedy.updates=20", "greedy.starts_every=1")
+    cfg = _cfg(tmp_path, *overrides, *rounds)
+    run = tmp_path / "run"
+    first = train(cfg, run)
+    policy_before = (run / "policy.pt").read_bytes()
+    greedy = OmegaConf.merge(cfg.greedy, {"updates": 30, "checks": 3, "confirm": 30})
+    again = greedy_again(run, tmp_path / "again", greedy, command="python recipes/greedy.py ...")
+    assert again["greedy"]["updates"] == 30 and again["greedy"]["confirm_snapshots"] == 30
+    assert again["greedy"]["start"]["candidates"] == first["greedy"]["start"]["candidates"]  # the same kept actors
+    assert again["greedy_from"] == {"run": str(run), "command": "python recipes/greedy.py ..."}
+    assert again["train_frames"] == first["train_frames"] and again["test_split"] == first["test_split"]
+    out = tmp_path / "again"
+    assert all((out / name).exists() for name in ("policy.pt", "result.json", "progress.csv", "eval_per_snapshot.npz"))
+    assert not (out / "checkpoint.pt").exists() and (run / "policy.pt").read_bytes() == policy_before
+    with pytest.raises(ConfigError, match="holds a run already"):
+        greedy_again(run, out, greedy)
+    with pytest.raises(FileNotFoundError, match="checkpoint.pt"):  # the new folder keeps none
+        greedy_again(out, tmp_path / "third", greedy)

@@ -120,6 +120,7 @@ def evaluate_agent(
         "train_seconds": trained.get("train_seconds"),
         "peak_rss_mb": trained.get("peak_rss_mb"),
         "greedy": trained.get("greedy"),  # the final greedy improvement's figures (conf/greedy/)
+        **({"greedy_from": trained["greedy_from"]} if trained.get("greedy_from") else {}),
         "safe_exploration": exploration_name(run_cfg),
         "rejected_transitions": trained.get("rejected_transitions", 0),  # stored unexecuted (the DC screen)
         **lagrange_trace(record["progress"]),

@@ -89,6 +89,7 @@ RESULT_KEYS = (
     "greedy",
     "rejected_transitions",
     "test_split",  # the split the run's own final evaluation (eval_per_snapshot.npz) was measured on
+    "greedy_from",  # a greedy step taken again (recipes/greedy.py): the run it was taken from and the command
 )
 #: the columns of a run's periodic evaluations (``progress.csv``) a report keeps
 PROGRESS_KEYS = TRAINING_LOG_FIELDS[2:]

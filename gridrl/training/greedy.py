@@ -8,6 +8,7 @@ critics (and optionally the grid's DC model), in rounds that each must pass a va
 from __future__ import annotations
 
 import copy
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -232,6 +233,7 @@ def greedy_improvement(cfg: DictConfig, setup, model=None, starts: list | None =
     from the best of them on the validation split (``choose_start``). ``greedy.confirm`` n > 0: the kept round
     must also solve at least as many of n more snapshots (``confirmation_split``) as the start did
     (``GreedyCourse.keep``), so that a round is not kept for a clean validation split it passed by chance."""
+    began = time.perf_counter()
     g, learner = cfg.greedy, setup.learner
     n = int(g.updates)
     if len(setup.buffer) < int(cfg.optim.batch_size):
@@ -327,4 +329,5 @@ def greedy_improvement(cfg: DictConfig, setup, model=None, starts: list | None =
             else {}
         ),
         **({"start": chosen} if chosen is not None else {}),
+        "seconds": time.perf_counter() - began,
     }

@@ -158,8 +158,9 @@ def checkpoint(run_dir: Path, setup: Setup, progress: Progress, collector) -> No
     save_checkpoint(run_dir / CHECKPOINT, ResumePoint.of(setup, progress, collector).state_dict())
 
 
-def finish(cfg, run_dir: Path, setup: Setup, progress: Progress, start: float) -> dict:
-    """The final evaluation on the whole test split, written with the policy into the run folder."""
+def finish(cfg, run_dir: Path, setup: Setup, progress: Progress, start: float, greedy_from: dict | None = None) -> dict:
+    """The final evaluation on the whole test split, written with the policy into the run folder (``greedy_from``:
+    where the greedy step was taken again, ``greedy_again``)."""
     policy = setup.learner.policy
     final = evaluate_policy(policy, setup.grid, setup.problem, setup.test, cfg.env)
     references = References.of(setup.test)  # the share of the oracle's (and the optimum's) loss reduction
@@ -180,6 +181,7 @@ def finish(cfg, run_dir: Path, setup: Setup, progress: Progress, start: float) -
         greedy=progress.greedy,
         train_seconds=progress.history[-1]["seconds"] if progress.history else time.perf_counter() - start,
         test_split=split_fingerprint(setup.test),  # the split eval_per_snapshot.npz was measured on
+        **({"greedy_from": greedy_from} if greedy_from is not None else {}),
     )
     np.savez(run_dir / "eval_per_snapshot.npz", **final.pop("per_snapshot"))
     save_policy(run_dir / POLICY_FILE, policy, setup.meta, setup.config)
