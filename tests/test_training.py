@@ -175,26 +175,42 @@ def test_greedy_course_prefers_the_round_that_solves_more():
     assert c.keep(policy) == {"updates_kept": 4, "success": 0.995, "loss_mw": 856.2}
 
 
-def test_greedy_confirmation_refuses_rounds_that_solve_fewer_confirmation_snapshots_than_the_start():
-    """``greedy.confirm``: the best-ranked round that fails more confirmation snapshots than the start is refused
-    and the next-ranked one is checked; when every one is refused the policy goes back to the start."""
+def test_greedy_confirmation_keeps_the_first_ranked_round_that_solves_its_validation_share():
+    """``greedy.confirm``: the ranked rounds are checked in order and the first that solves as large a share of the
+    confirmation snapshots as of the validation ones (and as the start) is kept; a round that only beats the
+    start is refused while a later one may still be confirmed."""
     policy = torch.nn.Linear(1, 1, bias=False)
-    confirmation = {0.0: 0.999, 90.0: 0.9995, 85.0: 0.998, 80.0: 0.997}  # weight (start 0) -> confirmation solved
-    c = _course(1.0, 100.0, patience=1)
-    _judge_rounds([c], policy, [(1.0, 90.0), (1.0, 80.0), (0.999, 70.0), (1.0, 85.0)])
-    assert [r.loss_mw for r in c.ranked()] == [80.0, 85.0, 90.0]  # the round at 70 MW lost a validation snapshot
+    confirmation = {0.0: 0.999, 90.0: 1.0, 85.0: 0.9995, 80.0: 0.997}  # weight (start 0) -> confirmation solved
+    c = _course(0.9, 100.0, patience=1)
+    _judge_rounds([c], policy, [(1.0, 90.0), (1.0, 80.0), (0.9, 70.0), (1.0, 85.0)])
+    assert [r.loss_mw for r in c.ranked()] == [80.0, 85.0, 90.0, 70.0]
     kept = c.keep(policy, lambda: confirmation[policy.weight.item()])
     assert kept == {
         "updates_kept": 2,
         "success": 1.0,
         "loss_mw": 90.0,
         "confirm_success_rate_before": 0.999,
-        "confirm_success_rate": 0.9995,
-        "confirm_refused": 2,
+        "confirm_success_rate": 1.0,
+        "confirm_refused": 2,  # 80 MW: fewer than the start; 85 MW: more than the start, less than all
+        "confirm_checked": 3,
+        "confirm_passed": True,
     }
     assert policy.weight.item() == 90.0
-    confirmation[90.0] = 0.99
-    assert c.keep(policy, lambda: confirmation[policy.weight.item()])["updates_kept"] == 0
+
+
+def test_greedy_confirmation_without_a_confirmed_round_keeps_the_best_checked_one_only_if_it_beats_the_start():
+    """When no checked round is confirmed, the one that solves the most confirmation snapshots is kept if it solves
+    more than the start (a collapsed start), else the start; ``max_checks`` bounds how many rounds are checked."""
+    policy = torch.nn.Linear(1, 1, bias=False)
+    confirmation = {0.0: 0.815, 90.0: 0.9985, 80.0: 0.997, 85.0: 0.999}
+    c = _course(0.8, 1300.0)
+    _judge_rounds([c], policy, [(1.0, 90.0), (1.0, 80.0), (1.0, 85.0)])
+    kept = c.keep(policy, lambda: confirmation[policy.weight.item()], max_checks=2)  # 80 and 85 MW checked
+    assert (kept["updates_kept"], kept["confirm_success_rate"], kept["confirm_passed"]) == (6, 0.999, False)
+    assert (kept["confirm_checked"], kept["confirm_refused"]) == (2, 2) and policy.weight.item() == 85.0
+    confirmation[0.0] = 0.9995  # a start that solves more than every checked round is kept
+    kept = c.keep(policy, lambda: confirmation[policy.weight.item()])
+    assert (kept["updates_kept"], kept["confirm_success_rate"], kept["confirm_checked"]) == (0, 0.9995, 3)
     assert policy.weight.item() == 0.0
 
 

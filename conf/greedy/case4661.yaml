@@ -1,7 +1,7 @@
 # case4661's default greedy step: on the DC model (greedy=none turns it off), with wider margins than activsg2000's
 # (at 0.95 x the limits a round that kept every validation snapshot overflowed 3 of 1,000 test snapshots), in 60
 # short rounds that go on through every round even when rounds in a row lose validation snapshots (those are never
-# kept), the kept round checked once more on 2,000 confirmation snapshots, and without the cost critic (weighed in
+# kept), the kept round checked once more on 2,000 confirmation snapshots (at most 10 rounds checked), and without the cost critic (weighed in
 # at 4-64 it lost 0.2-26 % of the validation snapshots)
 defaults:
   - dc
@@ -9,7 +9,8 @@ defaults:
 updates: 6000
 checks: 60
 validation: 1000
-confirm: 2000          # the kept round must also solve as many of 2,000 more snapshots as the start
+confirm: 2000          # the kept round must also solve as large a share of 2,000 more snapshots
+confirm_checks: 10     # about 30 s each
 cost_weight: 0.0
 patience: 60           # rounds in a row that may solve fewer validation snapshots before the course ends
 dc_margin: 0.9

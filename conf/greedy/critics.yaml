@@ -8,8 +8,11 @@ updates: 1000         # actor updates in all
 lr: 1.0e-4
 checks: 4             # in this many rounds, each kept only if it solves as many validation snapshots at lower losses
 validation: 1000      # snapshots of the training distribution, drawn with their own seed, that each round is checked on
-confirm: 0            # > 0: the kept round must also solve at least as many of this many more snapshots (their own
-                      #   seed) as the start, else the next-ranked round is checked, and so on (0: no confirmation)
+confirm: 0            # > 0: the kept round must also solve as large a share of this many more snapshots (their own
+                      #   seed) as of the validation ones and as the start, else the next-ranked round is checked;
+                      #   when none is, the checked round that solves the most is kept if it beats the start
+                      #   (0: no confirmation)
+confirm_checks: 0     # confirm > 0: at most this many ranked rounds are checked (0: all)
 cost_weight: 1.0      # SSAC: weight of the cost critic (plain SAC: 0, its own objective)
 retries: 3            # SSAC: a round that solves fewer is taken again with 4x the cost weight, this many times
 patience: 0           # without retries (cost_weight 0, plain SAC): rounds in a row that may solve fewer, the course

@@ -122,6 +122,7 @@ def validate_greedy(cfg: DictConfig) -> None:
     check_integer(cfg, "greedy.starts_every", low=0)
     check_integer(cfg, "greedy.validation", low=1)
     check_integer(cfg, "greedy.confirm", low=0)
+    check_integer(cfg, "greedy.confirm_checks", low=0)
     check_number(cfg, "greedy.cost_weight", low=0)
     check_number(cfg, "greedy.dc_margin", low=0, open_low=True)
     check_number(cfg, "greedy.dc_freq_margin", low=0, open_low=True, optional=True)

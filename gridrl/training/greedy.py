@@ -154,34 +154,57 @@ class GreedyCourse:
         losses (an earlier round before a later one at the same figures)."""
         return sorted(self.standing, key=lambda r: (-r.success, r.loss_mw))
 
-    def keep(self, policy: torch.nn.Module, confirm: Callable[[], float] | None = None) -> dict:
-        """Leave ``policy`` at the kept round: the best-ranked one; with ``confirm`` (the policy's success on a
-        confirmation split), the best-ranked one that solves at least as many confirmation snapshots as the start,
-        else the start. Returns the kept figures (``updates_kept``, ``success``, ``loss_mw``) and, with ``confirm``,
-        the confirmation's (``confirm_success_rate_before``, ``confirm_success_rate``, ``confirm_refused``)."""
-        kept = {"updates_kept": 0, "success": self.success_before, "loss_mw": self.loss_before_mw}
-        figures = {}
-        if confirm is not None:
+    def keep(self, policy: torch.nn.Module, confirm: Callable[[], float] | None = None, max_checks: int = 0) -> dict:
+        """Leave ``policy`` at the kept round: the best-ranked one. With ``confirm`` (the policy's success on a
+        confirmation split), the ranked rounds are checked in order, at most ``max_checks`` of them (0: all), and
+        the first one confirmed is kept: it solves at least as large a share of the confirmation snapshots as of
+        the validation ones, and at least as large a share as the start. When none is confirmed, the checked round
+        that solves the most confirmation snapshots is kept if it solves more than the start, else the start.
+        Returns the kept figures (``updates_kept``, ``success``, ``loss_mw``) and, with ``confirm``, the
+        confirmation's (``confirm_success_rate_before``, ``confirm_success_rate``, ``confirm_refused``,
+        ``confirm_checked``, ``confirm_passed``)."""
+        start = {"updates_kept": 0, "success": self.success_before, "loss_mw": self.loss_before_mw}
+        ranked = self.ranked()
+        if confirm is None:
+            if ranked:
+                policy.load_state_dict({**self.start_state, **ranked[0].state})
+                return _kept_figures(ranked[0])
             policy.load_state_dict(self.start_state)
-            before = confirm()
-            figures = {"confirm_success_rate_before": before, "confirm_success_rate": before, "confirm_refused": 0}
-        for candidate in self.ranked():
+            return start
+        policy.load_state_dict(self.start_state)
+        before = confirm()
+        figures = {"confirm_success_rate_before": before, "confirm_refused": 0}
+        best: tuple[float, StandingRound] | None = None
+        checked = ranked[:max_checks] if max_checks > 0 else ranked
+        for candidate in checked:
             policy.load_state_dict({**self.start_state, **candidate.state})
-            if confirm is not None:
-                success = confirm()
-                print(
-                    f"greedy confirmation: the round at {candidate.updates} updates solves {success:.4f} of the "
-                    f"confirmation snapshots, the start {figures['confirm_success_rate_before']:.4f}"
-                )
-                if success < figures["confirm_success_rate_before"]:
-                    figures["confirm_refused"] += 1
-                    continue
-                figures["confirm_success_rate"] = success
-            kept = {"updates_kept": candidate.updates, "success": candidate.success, "loss_mw": candidate.loss_mw}
-            break
-        else:
-            policy.load_state_dict(self.start_state)
-        return {**kept, **figures}
+            success = confirm()
+            bar = max(before, candidate.success)
+            print(
+                f"greedy confirmation: the round at {candidate.updates} updates solves {success:.4f} of the "
+                f"confirmation snapshots (needs {bar:.4f}: its validation share and the start's)"
+            )
+            if success >= bar:
+                return {
+                    **_kept_figures(candidate),
+                    **figures,
+                    "confirm_success_rate": success,
+                    "confirm_checked": figures["confirm_refused"] + 1,
+                    "confirm_passed": True,
+                }
+            figures["confirm_refused"] += 1
+            if best is None or success > best[0]:
+                best = (success, candidate)
+        figures |= {"confirm_checked": len(checked), "confirm_passed": False}
+        if best is not None and best[0] > before:
+            policy.load_state_dict({**self.start_state, **best[1].state})
+            return {**_kept_figures(best[1]), **figures, "confirm_success_rate": best[0]}
+        policy.load_state_dict(self.start_state)
+        return {**start, **figures, "confirm_success_rate": before}
+
+
+def _kept_figures(kept: StandingRound) -> dict:
+    return {"updates_kept": kept.updates, "success": kept.success, "loss_mw": kept.loss_mw}
 
 
 def keep_start(cfg: DictConfig, policy: torch.nn.Module, progress) -> None:
@@ -231,8 +254,9 @@ def greedy_improvement(cfg: DictConfig, setup, model=None, starts: list | None =
     reward critics. ``updates`` counts every step taken, undone ones included; ``updates_kept`` those in the
     returned policy. ``starts`` (``keep_start``'s, with the final actor at ``frames`` env steps): the step starts
     from the best of them on the validation split (``choose_start``). ``greedy.confirm`` n > 0: the kept round
-    must also solve at least as many of n more snapshots (``confirmation_split``) as the start did
-    (``GreedyCourse.keep``), so that a round is not kept for a clean validation split it passed by chance."""
+    must also solve as large a share of n more snapshots (``confirmation_split``) as of the validation split and as
+    the start does, checking at most ``greedy.confirm_checks`` ranked rounds (``GreedyCourse.keep``), so that a
+    round is not kept for a clean validation split it passed by chance."""
     began = time.perf_counter()
     g, learner = cfg.greedy, setup.learner
     n = int(g.updates)
@@ -300,7 +324,7 @@ def greedy_improvement(cfg: DictConfig, setup, model=None, starts: list | None =
         def confirm() -> float:
             return evaluate_policy(policy, setup.grid, setup.problem, confirmation, cfg.env)["success_rate"]
 
-    kept = course.keep(policy, confirm)
+    kept = course.keep(policy, confirm, int(g.get("confirm_checks") or 0))
     for p, flag in zip(params, grad_before):
         p.requires_grad_(flag)
     with torch.no_grad():
