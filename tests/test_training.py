@@ -107,6 +107,35 @@ def test_greedy_improvement_kept_when_validated_undone_when_not_and_never_repeat
     assert greedy["validation_loss_mw_after"] < greedy["validation_loss_mw_before"]
 
 
+def test_an_evaluation_leaves_no_env_behind(grid, problem):
+    """TorchRL's done specs close over their env, so an evaluation's env (its split rows, its last rollout) is in
+    reference cycles: ``evaluate_policy`` frees them before it returns, so that a process evaluating many times
+    (the greedy step: 70 evaluations) does not pile up garbage between the cyclic collector's rare full runs."""
+    import gc
+
+    from omegaconf import OmegaConf
+
+    from gridrl.envs import FrequencyControlEnv
+    from gridrl.scenarios.dataset import generate_snapshots
+    from gridrl.scenarios.dataset_config import DatasetConfig
+
+    _, test = generate_snapshots(grid, DatasetConfig(n_snapshots=6, test_size=5, seed=5, oracle=False), False)
+    env_cfg = OmegaConf.create({"max_steps": 1, "freq_tolerance_hz": 0.02, "reward": {"e1": 1.0, "e2": 100.0}})
+
+    def envs() -> int:
+        return sum(isinstance(o, FrequencyControlEnv) for o in gc.get_objects())
+
+    gc.collect()
+    before = envs()
+    gc.disable()  # only what evaluate_policy collects itself is collected
+    try:
+        evaluate_policy(_RandomPolicy(grid.n_plant), grid, problem, test, env_cfg)
+        after = envs()
+    finally:
+        gc.enable()
+    assert after == before
+
+
 def test_evaluation_in_smaller_batches_gives_the_same_snapshots(grid, problem, monkeypatch):
     """A large grid's evaluation runs in fewer rows per batch (``EVAL_BATCH_NUMBERS``): every snapshot's verdict
     is the one of the 500-row batch, the last, shorter batch included, and its figures agree within float32

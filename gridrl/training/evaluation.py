@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import gc
 import platform
 import time
 from dataclasses import dataclass
@@ -102,7 +103,7 @@ def evaluate_policy(
             "shed_mw",
         )
     }
-    done_rows = 0
+    done_rows, rollout, final = 0, None, None
     tol = float(env_cfg.freq_tolerance_hz)
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         while done_rows < n:
@@ -131,6 +132,11 @@ def evaluate_policy(
             per["shed_mw"].append(final["shed_mw"][sl, 0].double().numpy())
             per["snapshot_index"].append(rollout[..., 0]["snapshot_index"][sl, 0].numpy())
             done_rows += take
+    # TorchRL's done specs close over their env, so the env, its rows of the split and the last rollout's fields
+    # are freed only by the cyclic collector, which in a long process (a greedy step evaluating 70 times) runs too
+    # rarely: case4661's garbage from one 1,000-snapshot evaluation is 0.4 GB
+    del env, base, rollout, final
+    gc.collect()
     per = {k: np.concatenate(v) for k, v in per.items()}
     loss_diff_pct = 100.0 * (per["benchmark_loss_mw"] - per["loss_mw"]) / per["benchmark_loss_mw"]
     per["loss_diff_pct"] = loss_diff_pct
