@@ -1,8 +1,8 @@
 # case4661's default greedy step: on the DC model (greedy=none turns it off), with wider margins than activsg2000's
 # (at 0.95 x the limits a round that kept every validation snapshot overflowed 3 of 1,000 test snapshots), in 60
 # short rounds that go on through every round even when rounds in a row lose validation snapshots (those are never
-# kept), the kept round checked once more on 2,000 confirmation snapshots (at most 10 rounds checked), and without the cost critic (weighed in
-# at 4-64 it lost 0.2-26 % of the validation snapshots)
+# kept), the kept round checked once more on 2,000 confirmation snapshots (at most 10 rounds checked), and without
+# the cost critic (weighed in at 4-64 it lost 0.2-26 % of the validation snapshots)
 defaults:
   - dc
   - _self_
