@@ -8,14 +8,12 @@ import shutil
 import time
 from pathlib import Path
 
-import numpy as np
-import torch
 from omegaconf import DictConfig, OmegaConf
 
 from gridrl.training.checkpoint import CHECKPOINT, POLICY_BEFORE_GREEDY_FILE, POLICY_FILE
 from gridrl.training.config import ConfigError, complete_config, validate_config
 from gridrl.training.greedy import greedy_enabled, greedy_improvement, greedy_model
-from gridrl.training.loop import finish
+from gridrl.training.loop import finish, seed_process
 from gridrl.training.policy_file import read_policy_file
 from gridrl.training.run_state import ResumePoint
 from gridrl.training.setup import make_setup
@@ -42,9 +40,7 @@ def greedy_again(run_dir: str | Path, out_dir: str | Path, greedy: DictConfig, c
     validate_config(cfg)
     if not greedy_enabled(cfg):
         raise ConfigError("config greedy.objective=none: it takes no greedy step")
-    torch.manual_seed(int(cfg.seed))
-    np.random.seed(int(cfg.seed))
-    torch.set_num_threads(int(cfg.torch_threads))
+    seed_process(cfg)
     start = time.perf_counter()
     setup = make_setup(cfg)
     progress = point.restore(setup, run_dir / CHECKPOINT)

@@ -44,15 +44,20 @@ def read_resume_state(path: Path) -> ResumePoint | None:
     return ResumePoint.read(Path(path))
 
 
+def seed_process(cfg: DictConfig) -> None:
+    """Seed torch's and NumPy's global streams with ``cfg.seed`` and set torch's threads (``cfg.torch_threads``)."""
+    torch.manual_seed(int(cfg.seed))
+    np.random.seed(int(cfg.seed))
+    torch.set_num_threads(int(cfg.torch_threads))
+
+
 def train(cfg: DictConfig, run_dir: Path) -> dict:
     """Train one agent; returns the final evaluation (Table II row) and writes logs/checkpoints in run_dir."""
     complete_config(cfg)
     validate_config(cfg)
     run_dir = Path(run_dir)
     resume = read_resume_state(run_dir / CHECKPOINT)
-    torch.manual_seed(int(cfg.seed))
-    np.random.seed(int(cfg.seed))
-    torch.set_num_threads(int(cfg.torch_threads))
+    seed_process(cfg)
     run_dir.mkdir(parents=True, exist_ok=True)
     setup = make_setup(cfg)
     learner, buffer = setup.learner, setup.buffer
